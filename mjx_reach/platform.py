@@ -1,8 +1,8 @@
 """XLA settings this project needs before JAX starts.
 
-On CPU, XLA's fusion emitters make vmapped MJX physics 20-30x slower (see the platform notes), so the
-flag below is set whenever the user has not chosen XLA_FLAGS. It only affects the CPU backend, so it
-is harmless on a GPU.
+On CPU, XLA's fusion emitters make vmapped MJX physics 20-30x slower (see the platform notes), so
+the flag below is set whenever the user has not chosen it. It only affects the CPU backend, so it is
+harmless on a GPU.
 """
 
 import os

@@ -7,7 +7,11 @@
   contact work. The ball is a mocap body the env moves at every reset. -->
 <mujoco model="ur3_reach">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="0.01" integrator="implicitfast"/>
+  <!-- Joint ranges are kept by the env's velocity command (a servoed arm stops at its limit), so
+       limit constraints are off and MJX runs no constraint solver at all. -->
+  <option timestep="0.01" integrator="implicitfast">
+    <flag limit="disable"/>
+  </option>
 
   <visual>
     <headlight ambient="0.3 0.3 0.3" diffuse="0.4 0.4 0.4" specular="0 0 0"/>
@@ -16,7 +20,7 @@
 
   <default>
     <geom contype="0" conaffinity="0" condim="1" density="0"/>
-    <joint type="hinge" axis="0 0 1" damping="0.5" armature="0.05"/>
+    <joint type="hinge" axis="0 0 1" range="-6.28318531 6.28318531" damping="0.5" armature="0.05"/>
     <default class="arm">
       <geom type="capsule" rgba="0.62 0.66 0.72 1"/>
     </default>

@@ -1,0 +1,327 @@
+"""The UR3 reach task as pure JAX functions over MJX (paper: "Reach Task", "Reward Benchmark").
+
+A UR3 with six velocity-controlled joints must bring the tip of its head within `success_radius`
+of a red ball placed uniformly at random in a reachable box. Observations are the six joint
+angles, the privileged ball position (for the state pipeline and rewards only) and, when the config
+asks for them, two 64x64 RGB camera frames (front, wrist). Actions are joint velocities, given in
+[-1, 1] and scaled to the UR3's limits (180 deg/s base/shoulder/elbow, 360 deg/s wrists).
+
+`ReachEnv.reset/step` handle one env and `jax.vmap` over a batch; `VecReachEnv` is the batched
+helper for training: it renders all envs at once (so the Warp backend can be used) and resets
+finished envs on the step after they end ("next-step" auto-reset), so the terminal observation of
+every episode is seen once and no frame is rendered twice.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from importlib import resources
+from typing import Any, Literal
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+from mujoco import mjx
+
+from mjx_reach import render
+
+ARM_JOINTS = ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3")
+CAMERAS = ("front", "wrist")
+# Joint velocity limits of the UR3 (rad/s): 180 deg/s for the big joints, 360 deg/s for wrists.
+VELOCITY_LIMITS = (np.pi, np.pi, np.pi, 2 * np.pi, 2 * np.pi, 2 * np.pi)
+
+
+def load_model() -> mujoco.MjModel:
+    """The UR3 reach scene of `assets/ur3_reach.xml` as a `mujoco.MjModel`."""
+    xml = resources.files("mjx_reach").joinpath("assets/ur3_reach.xml").read_text()
+    return mujoco.MjModel.from_xml_string(xml)
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+    """Reach task settings. Frozen, so it can be a static argument and a checkpoint field."""
+
+    episode_length: int = 100
+    """Control steps per episode (the paper's T)."""
+    n_substeps: int = 5
+    """MJX physics steps of the model's 0.01 s timestep per control step (0.05 s control period)."""
+    reward: Literal["continuous", "sparse"] = "continuous"
+    """`continuous`: exp(-d) + 100 within eps; `sparse`: 1 within eps else 0 (d: tip to ball)."""
+    success_radius: float = 0.025
+    """eps of the paper: the tip must come within this distance (m) of the ball centre."""
+    terminate_on_success: bool = True
+    """End the episode (a true terminal, not a timeout) on the first step within eps."""
+    target_low: tuple[float, float, float] = (0.15, -0.25, 0.05)
+    """Lower corner (m, world frame) of the box the ball is sampled in."""
+    target_high: tuple[float, float, float] = (0.40, 0.25, 0.35)
+    """Upper corner (m, world frame) of the box the ball is sampled in."""
+    home_qpos: tuple[float, ...] = (0.0, -2.0, 1.3, -0.87, -1.5708, 0.0)
+    """Joint angles at reset: head pointing down, tip above the target box."""
+    init_noise: float = 0.05
+    """Half-width (rad) of the uniform noise added to `home_qpos` at reset."""
+    render: bool = False
+    """Render both cameras into `obs["pixels"]`; state-only runs leave it off and pay nothing."""
+    image_size: int = 64
+    """Height and width of each camera frame."""
+    render_backend: Literal["jax", "warp"] = "jax"
+    """`jax`: the pure-JAX ray caster; `warp`: MJX's Warp batch renderer (needs warp-lang)."""
+
+    def __post_init__(self) -> None:
+        if self.episode_length < 1:
+            raise ValueError(f"episode_length must be >= 1, got {self.episode_length}")
+        if self.n_substeps < 1:
+            raise ValueError(f"n_substeps must be >= 1, got {self.n_substeps}")
+        if self.reward not in ("continuous", "sparse"):
+            raise ValueError(f"reward must be 'continuous' or 'sparse', got {self.reward!r}")
+        if self.success_radius <= 0:
+            raise ValueError(f"success_radius must be > 0, got {self.success_radius}")
+        if any(lo > hi for lo, hi in zip(self.target_low, self.target_high, strict=True)):
+            raise ValueError(
+                f"target_low {self.target_low} must be <= target_high {self.target_high}"
+            )
+        if len(self.home_qpos) != len(ARM_JOINTS):
+            raise ValueError(f"home_qpos needs {len(ARM_JOINTS)} angles, got {len(self.home_qpos)}")
+        if self.image_size < 8:
+            raise ValueError(f"image_size must be >= 8, got {self.image_size}")
+        if self.render_backend not in ("jax", "warp"):
+            raise ValueError(f"render_backend must be 'jax' or 'warp', got {self.render_backend!r}")
+
+
+@struct.dataclass
+class State:
+    """One env (or, with a leading axis, a batch of envs).
+
+    `obs`: joints (6,), target (3,), pixels (2, H, W, 3) uint8 when rendering.
+    `metrics`: distance (m), success (this step within eps), reached (within eps at any step of
+    this episode), nan_resets (physics blow-ups so far, cumulative), bad_actions (non-finite action
+    entries this step). `info`: target_pos (3,), step, truncation (1 at a timeout), reset_step (1
+    when this state starts a new episode, so the transition into it must not be learned from),
+    rng (this env's key for its next reset).
+    """
+
+    data: mjx.Data
+    obs: dict[str, jax.Array]
+    reward: jax.Array
+    done: jax.Array
+    metrics: dict[str, jax.Array]
+    info: dict[str, Any]
+
+
+class ReachEnv:
+    """The UR3 reach task. `reset(key)` and `step(state, action)` are pure and jit/vmap-able."""
+
+    def __init__(self, config: EnvConfig = EnvConfig()):
+        self.config = config
+        self.mj_model = load_model()
+        self.mjx_model = mjx.put_model(self.mj_model)
+        m = self.mj_model
+        self._qpos_adr = np.array([m.jnt_qposadr[m.joint(j).id] for j in ARM_JOINTS])
+        self._qvel_adr = np.array([m.jnt_dofadr[m.joint(j).id] for j in ARM_JOINTS])
+        self._tip_site = m.site("tip").id
+        self._target_mocap = m.body_mocapid[m.body("target").id]
+        self._joint_low = np.array([m.jnt_range[m.joint(j).id][0] for j in ARM_JOINTS])
+        self._joint_high = np.array([m.jnt_range[m.joint(j).id][1] for j in ARM_JOINTS])
+        self._velocity_limits = np.array(VELOCITY_LIMITS, np.float32)
+        self._control_dt = m.opt.timestep * config.n_substeps
+        self._scene = (
+            render.make_scene(m, config.image_size, config.image_size, CAMERAS)
+            if config.render
+            else None
+        )
+
+    @property
+    def action_size(self) -> int:
+        return len(ARM_JOINTS)
+
+    @property
+    def observation_shapes(self) -> dict[str, tuple[int, ...]]:
+        """Shape of each `obs` field of one env."""
+        shapes = {"joints": (len(ARM_JOINTS),), "target": (3,)}
+        if self.config.render:
+            shapes["pixels"] = (len(CAMERAS), self.config.image_size, self.config.image_size, 3)
+        return shapes
+
+    # ---- pure functions of one env -------------------------------------------------------------
+
+    def reset(self, key: jax.Array) -> State:
+        """A new episode: home pose with noise, ball sampled in the target box."""
+        return self.render_state(self.reset_physics(key))
+
+    def step(self, state: State, action: jax.Array) -> State:
+        """One control step: `action` (6,) in [-1, 1], scaled to the joint velocity limits."""
+        return self.render_state(self.step_physics(state, action))
+
+    def reset_physics(self, key: jax.Array) -> State:
+        """`reset` without rendering: `obs["pixels"]` (if configured) is zeros."""
+        cfg = self.config
+        key, noise_key, target_key = jax.random.split(key, 3)
+        noise = jax.random.uniform(
+            noise_key, (len(ARM_JOINTS),), minval=-cfg.init_noise, maxval=cfg.init_noise
+        )
+        qpos = (
+            jnp.asarray(self.mj_model.qpos0, jnp.float32)
+            .at[self._qpos_adr]
+            .set(jnp.asarray(cfg.home_qpos, jnp.float32) + noise)
+        )
+        target = jax.random.uniform(
+            target_key,
+            (3,),
+            minval=jnp.asarray(cfg.target_low, jnp.float32),
+            maxval=jnp.asarray(cfg.target_high, jnp.float32),
+        )
+        data = mjx.make_data(self.mjx_model).replace(qpos=qpos)
+        data = data.replace(mocap_pos=data.mocap_pos.at[self._target_mocap].set(target))
+        data = mjx.forward(self.mjx_model, data)
+        distance = self._distance(data, target)
+        zero = jnp.zeros((), jnp.float32)
+        metrics = {
+            "distance": distance,
+            "success": zero,
+            "reached": zero,
+            "nan_resets": zero,
+            "bad_actions": zero,
+        }
+        info = {
+            "target_pos": target,
+            "step": jnp.zeros((), jnp.int32),
+            "truncation": zero,
+            "reset_step": jnp.ones((), jnp.float32),
+            "rng": key,
+        }
+        obs = self._observe(data, target)
+        return State(data=data, obs=obs, reward=zero, done=zero, metrics=metrics, info=info)
+
+    def step_physics(self, state: State, action: jax.Array) -> State:
+        """`step` without rendering: `obs["pixels"]` keeps the previous frame."""
+        cfg = self.config
+        finite = jnp.isfinite(action)
+        action = jnp.clip(jnp.where(finite, action, 0.0), -1.0, 1.0)
+        qpos = state.data.qpos[self._qpos_adr]
+        velocity = self._limit_velocity(qpos, action * self._velocity_limits)
+        data = state.data.replace(ctrl=velocity)
+        data = jax.lax.fori_loop(0, cfg.n_substeps, lambda _, d: mjx.step(self.mjx_model, d), data)
+
+        target = state.info["target_pos"]
+        distance = self._distance(data, target)
+        success = (distance < cfg.success_radius).astype(jnp.float32)
+        if cfg.reward == "continuous":
+            reward = jnp.exp(-distance) + 100.0 * success
+        else:
+            reward = success
+        step = state.info["step"] + 1
+        timeout = (step >= cfg.episode_length).astype(jnp.float32)
+        terminal = success if cfg.terminate_on_success else jnp.zeros_like(success)
+        done = jnp.maximum(terminal, timeout)
+        metrics = {
+            **state.metrics,
+            "distance": distance,
+            "success": success,
+            "reached": jnp.maximum(state.metrics["reached"], success),
+            "bad_actions": jnp.sum(~finite).astype(jnp.float32),
+        }
+        info = {
+            **state.info,
+            "step": step,
+            "truncation": timeout * (1.0 - terminal),
+            "reset_step": jnp.zeros((), jnp.float32),
+        }
+        obs = {**self._observe(data, target), **_pixels_of(state.obs)}
+        stepped = State(data=data, obs=obs, reward=reward, done=done, metrics=metrics, info=info)
+
+        # A physics blow-up must not poison the batch: start this env over and count it.
+        blew_up = ~(jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel)))
+        fresh = self.reset_physics(state.info["rng"])
+        fresh = fresh.replace(
+            metrics={**fresh.metrics, "nan_resets": state.metrics["nan_resets"] + 1.0},
+            obs={**fresh.obs, **_pixels_of(state.obs)},
+        )
+        return _select(blew_up, fresh, stepped)
+
+    def render_state(self, state: State) -> State:
+        """Fill `obs["pixels"]` (2, H, W, 3) uint8 with the JAX ray caster, if rendering is on."""
+        if self._scene is None:
+            return state
+        frames = render.render(self._scene, state.data)
+        return state.replace(obs={**state.obs, "pixels": frames.rgb})
+
+    # ---- helpers ------------------------------------------------------------------------------
+
+    def _observe(self, data: mjx.Data, target: jax.Array) -> dict[str, jax.Array]:
+        obs = {"joints": data.qpos[self._qpos_adr], "target": target}
+        if self.config.render:
+            size = self.config.image_size
+            obs["pixels"] = jnp.zeros((len(CAMERAS), size, size, 3), jnp.uint8)
+        return obs
+
+    def _distance(self, data: mjx.Data, target: jax.Array) -> jax.Array:
+        return jnp.linalg.norm(data.site_xpos[self._tip_site] - target)
+
+    def _limit_velocity(self, qpos: jax.Array, velocity: jax.Array) -> jax.Array:
+        # Joint limits are kept by the velocity command, not by MuJoCo limit constraints (disabled
+        # in the model): a servoed arm stops at its limit, and MJX then runs no constraint solver.
+        low = (self._joint_low - qpos) / self._control_dt
+        high = (self._joint_high - qpos) / self._control_dt
+        return jnp.clip(velocity, jnp.minimum(low, 0.0), jnp.maximum(high, 0.0))
+
+
+def _pixels_of(obs: dict[str, jax.Array]) -> dict[str, jax.Array]:
+    return {"pixels": obs["pixels"]} if "pixels" in obs else {}
+
+
+def _select(pred: jax.Array, on_true: State, on_false: State) -> State:
+    """Per-env `where` over whole states; `pred` has the batch shape of `on_true.done`."""
+
+    def pick(a: jax.Array, b: jax.Array) -> jax.Array:
+        p = jnp.reshape(pred, pred.shape + (1,) * (a.ndim - pred.ndim))
+        return jnp.where(p, a, b)
+
+    return jax.tree.map(pick, on_true, on_false)
+
+
+class VecReachEnv:
+    """`num_envs` reach envs stepped together, with next-step auto-reset and batched rendering.
+
+    A state with `done` is returned as is (its obs is the terminal observation); on the next
+    `step` that env is reset instead of stepped, its action ignored, and `info["reset_step"]` is 1
+    so training drops that transition.
+    """
+
+    def __init__(self, env: ReachEnv, num_envs: int):
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        self.env = env
+        self.num_envs = num_envs
+        cfg = env.config
+        self._render = (
+            render.make_batch_renderer(
+                env.mj_model,
+                cfg.image_size,
+                cfg.image_size,
+                num_envs,
+                backend=cfg.render_backend,
+                cameras=CAMERAS,
+            )
+            if cfg.render
+            else None
+        )
+
+    def reset(self, key: jax.Array) -> State:
+        """Reset all envs; `key` is split into one key per env."""
+        keys = jax.random.split(key, self.num_envs)
+        return self._with_pixels(jax.vmap(self.env.reset_physics)(keys))
+
+    def step(self, state: State, action: jax.Array) -> State:
+        """Step all envs with `action` (num_envs, 6); envs that ended last step start over."""
+        stepped = jax.vmap(self.env.step_physics)(state, action)
+        fresh = jax.vmap(self.env.reset_physics)(state.info["rng"])
+        fresh = fresh.replace(
+            metrics={**fresh.metrics, "nan_resets": stepped.metrics["nan_resets"]}
+        )
+        return self._with_pixels(_select(state.done > 0, fresh, stepped))
+
+    def _with_pixels(self, state: State) -> State:
+        if self._render is None:
+            return state
+        return state.replace(obs={**state.obs, "pixels": self._render(state.data).rgb})
