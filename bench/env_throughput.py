@@ -1,0 +1,123 @@
+"""Rendered env steps/s: MJX physics + both 64x64 cameras, per renderer backend and env count.
+
+Prints, in one run, for each env count: MJX physics alone, MJX physics + the pure-JAX ray caster,
+MJX physics + MJX's Warp renderer (where warp-lang is installed), and the baseline a user would
+otherwise pick: the same scene stepped by MuJoCo on the CPU and drawn by `mujoco.Renderer`
+(one thread, EGL or OSMesa), with each figure's ratio to that baseline.
+
+    python bench/env_throughput.py --num-envs 16 64            # CPU
+    python bench/env_throughput.py --num-envs 256 1024 4096 8192  # GPU
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import os
+import time
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+from mjx_reach.env import CAMERAS, EnvConfig, ReachEnv, VecReachEnv  # noqa: E402
+
+
+def time_mjx(config: EnvConfig, num_envs: int, steps: int, repeats: int) -> tuple[float, float]:
+    """(env steps/s, compile s) of `steps` batched env steps as one jitted `lax.scan`."""
+    venv = VecReachEnv(ReachEnv(config), num_envs)
+
+    def rollout(state, key):
+        def body(state, key):
+            action = jax.random.uniform(key, (num_envs, 6), minval=-1.0, maxval=1.0)
+            state = venv.step(state, action)
+            # Touch the frames so the renderer cannot be dropped as dead code.
+            checksum = jnp.sum(state.obs["pixels"][:, :, 0, 0, 0]) if config.render else 0
+            return state, checksum
+
+        return jax.lax.scan(body, state, jax.random.split(key, steps))
+
+    rollout = jax.jit(rollout)
+    state = jax.jit(venv.reset)(jax.random.key(0))
+    start = time.perf_counter()
+    state, _ = jax.block_until_ready(rollout(state, jax.random.key(1)))
+    compile_s = time.perf_counter() - start
+    best = float("inf")
+    for i in range(repeats):
+        start = time.perf_counter()
+        state, _ = jax.block_until_ready(rollout(state, jax.random.key(2 + i)))
+        best = min(best, time.perf_counter() - start)
+    return num_envs * steps / best, compile_s
+
+
+def time_mujoco_cpu(config: EnvConfig, num_envs: int, steps: int) -> float:
+    """Env steps/s of MuJoCo on the CPU + `mujoco.Renderer` for both cameras, one thread."""
+    env = ReachEnv(config)
+    model = env.mj_model
+    datas = [mujoco.MjData(model) for _ in range(num_envs)]
+    rng = np.random.default_rng(0)
+    for data in datas:
+        data.qpos[:] = np.asarray(config.home_qpos)
+        mujoco.mj_forward(model, data)
+    renderer = mujoco.Renderer(model, config.image_size, config.image_size)
+    try:
+        start = time.perf_counter()
+        for _ in range(steps):
+            for data in datas:
+                data.ctrl[:] = rng.uniform(-1.0, 1.0, 6) * np.pi
+                for _ in range(config.n_substeps):
+                    mujoco.mj_step(model, data)
+                for camera in CAMERAS:
+                    renderer.update_scene(data, camera=camera)
+                    renderer.render()
+        elapsed = time.perf_counter() - start
+    finally:
+        renderer.close()
+    return num_envs * steps / elapsed
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--num-envs", type=int, nargs="+", default=[16, 64])
+    parser.add_argument("--steps", type=int, default=20, help="env steps per timed scan")
+    parser.add_argument("--repeats", type=int, default=3, help="timed scans; the best is kept")
+    parser.add_argument("--image-size", type=int, default=64)
+    parser.add_argument("--baseline-envs", type=int, default=16)
+    parser.add_argument("--baseline-steps", type=int, default=10)
+    args = parser.parse_args()
+
+    device = jax.devices()[0]
+    print(f"jax {jax.__version__} on {device.platform}: {device.device_kind}")
+    print(f"mujoco {mujoco.__version__}, MUJOCO_GL={os.environ['MUJOCO_GL']}")
+    base = EnvConfig(image_size=args.image_size)
+    baseline = time_mujoco_cpu(base, args.baseline_envs, args.baseline_steps)
+    print(
+        f"baseline: MuJoCo CPU + mujoco.Renderer (1 thread, 2 cameras "
+        f"{args.image_size}x{args.image_size}): {baseline:,.0f} env steps/s"
+    )
+    backends = {"physics only": EnvConfig(image_size=args.image_size)}
+    backends["jax caster"] = EnvConfig(image_size=args.image_size, render=True)
+    if importlib.util.find_spec("warp") is not None:
+        backends["warp renderer"] = EnvConfig(
+            image_size=args.image_size, render=True, render_backend="warp"
+        )
+    else:
+        print("warp renderer: skipped (warp-lang is not installed)")
+
+    header = f"{'envs':>6} | " + " | ".join(f"{name:>28}" for name in backends)
+    print(header)
+    print("-" * len(header))
+    for num_envs in args.num_envs:
+        cells = []
+        for config in backends.values():
+            rate, compile_s = time_mjx(config, num_envs, args.steps, args.repeats)
+            cells.append(f"{rate:>11,.0f}/s {rate / baseline:>7.1f}x c{compile_s:>4.0f}s")
+        print(f"{num_envs:>6} | " + " | ".join(f"{c:>28}" for c in cells), flush=True)
+    print("cells: env steps/s, ratio to the MuJoCo CPU baseline, compile seconds")
+
+
+if __name__ == "__main__":
+    main()
