@@ -202,6 +202,9 @@ class ReachEnv:
         velocity = self._limit_velocity(qpos, action * self._velocity_limits)
         data = state.data.replace(ctrl=velocity)
         data = jax.lax.fori_loop(0, cfg.n_substeps, lambda _, d: mjx.step(self.mjx_model, d), data)
+        # mjx.step leaves poses one substep behind the integrated qpos: bring sites, geoms and
+        # cameras up to date so rewards, frames and joint angles describe the same instant.
+        data = mjx.camlight(self.mjx_model, mjx.kinematics(self.mjx_model, data))
 
         target = state.info["target_pos"]
         distance = self._distance(data, target)
