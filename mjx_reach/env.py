@@ -58,7 +58,7 @@ class EnvConfig:
     target_high: tuple[float, float, float] = (0.40, 0.25, 0.35)
     """Upper corner (m, world frame) of the box the ball is sampled in."""
     home_qpos: tuple[float, ...] = (0.0, -2.0, 1.3, -0.87, -1.5708, 0.0)
-    """Joint angles at reset: head pointing down, tip above the target box."""
+    """Joint angles at reset: head pointing down, tip 5 cm above the top of the target box."""
     init_noise: float = 0.05
     """Half-width (rad) of the uniform noise added to `home_qpos` at reset."""
     render: bool = False
@@ -202,6 +202,13 @@ class ReachEnv:
         velocity = self._limit_velocity(qpos, action * self._velocity_limits)
         data = state.data.replace(ctrl=velocity)
         data = jax.lax.fori_loop(0, cfg.n_substeps, lambda _, d: mjx.step(self.mjx_model, d), data)
+        # The servo lags its command, so a joint can coast a little past its range: stop it there.
+        q = data.qpos[self._qpos_adr]
+        at_stop = (q < self._joint_low) | (q > self._joint_high)
+        data = data.replace(
+            qpos=data.qpos.at[self._qpos_adr].set(jnp.clip(q, self._joint_low, self._joint_high)),
+            qvel=data.qvel.at[self._qvel_adr].multiply(jnp.where(at_stop, 0.0, 1.0)),
+        )
         # mjx.step leaves poses one substep behind the integrated qpos: bring sites, geoms and
         # cameras up to date so rewards, frames and joint angles describe the same instant.
         data = mjx.camlight(self.mjx_model, mjx.kinematics(self.mjx_model, data))
