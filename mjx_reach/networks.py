@@ -1,0 +1,205 @@
+"""Flax Linen building blocks for Soft Actor-Critic (Haarnoja et al. 2018, the paper's agent).
+
+An `MLP`; a tanh-squashed Gaussian `Actor` that returns `(mean, log_std)` of the pre-tanh
+Gaussian; twin critics as one `nn.vmap`-ed `DoubleCritic` (params with a leading axis of
+`num_qs`, output `(num_qs, B)`); and pure functions for reparameterised sampling of the squashed
+Gaussian with the tanh change-of-variables correction of the log-probability (SAC paper, App. C).
+
+Encoders are pluggable: `Actor` and `DoubleCritic` take an `encoder` module that maps the
+observation dict to a feature vector `(B, F)` and is stored under the params key `"encoder"`
+(so a pipeline can copy the critic's encoder into the actor, DrQ/CURL style). The state pipeline's
+encoder is `ConcatEncoder`, identity on the named keys concatenated. This file imports nothing
+else of the project.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+STATE_KEYS = ("joints", "target")
+"""Observation keys the state pipeline feeds to the agent: joint angles (6) and ball xyz (3)."""
+
+
+def default_init(scale: float = 2.0) -> nn.initializers.Initializer:
+    """Truncated normal with variance `scale / fan_in` (He at 2, for ReLU layers).
+
+    Orthogonal init (jaxrl) is the other common choice; its QR decompositions made the jitted
+    SAC `init` compile about 2x slower on a busy 2-core CPU (8.2 s vs 3.8 s, 32x32 nets, once).
+    """
+    return nn.initializers.variance_scaling(scale, "fan_in", "truncated_normal")
+
+
+def flatten_obs(
+    obs: Mapping[str, jax.Array], keys: Sequence[str], batch_ndim: int = 1
+) -> jax.Array:
+    """Concatenate `obs[k]` for `k` in `keys` along the last axis, each flattened past the batch.
+
+    Args:
+        obs: dict of arrays sharing a leading batch shape of `batch_ndim` axes; leaves may have
+            any trailing shape. Integer leaves are cast to float32 (no rescaling).
+        keys: which entries, in this order.
+        batch_ndim: number of leading batch axes.
+
+    Returns:
+        `(*batch, F)` float32 features.
+    """
+    if not keys:
+        raise ValueError("flatten_obs needs at least one key")
+    parts = []
+    for k in keys:
+        x = jnp.asarray(obs[k], jnp.float32)
+        parts.append(jnp.reshape(x, x.shape[:batch_ndim] + (-1,)))
+    return jnp.concatenate(parts, axis=-1)
+
+
+def flatten_state_obs(obs: Mapping[str, jax.Array]) -> jax.Array:
+    """The state pipeline's input: `joints` (B, 6) and `target` (B, 3) -> (B, 9)."""
+    return flatten_obs(obs, STATE_KEYS)
+
+
+class ConcatEncoder(nn.Module):
+    """Parameter-free encoder: the named observation entries concatenated (`flatten_obs`)."""
+
+    keys: Sequence[str] = STATE_KEYS
+
+    @nn.compact
+    def __call__(self, obs: Mapping[str, jax.Array]) -> jax.Array:
+        return flatten_obs(obs, tuple(self.keys))
+
+
+class MLP(nn.Module):
+    """Dense layers with an activation between them (and after the last if `activate_final`)."""
+
+    hidden_sizes: Sequence[int]
+    activation: Callable[[jax.Array], jax.Array] = nn.relu
+    activate_final: bool = False
+    use_layer_norm: bool = False
+    """LayerNorm before each activation (RLPD: keeps critics stable at high update ratios)."""
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        for i, size in enumerate(self.hidden_sizes):
+            x = nn.Dense(size, kernel_init=default_init())(x)
+            if i + 1 < len(self.hidden_sizes) or self.activate_final:
+                if self.use_layer_norm:
+                    x = nn.LayerNorm()(x)
+                x = self.activation(x)
+        return x
+
+
+class Actor(nn.Module):
+    """Tanh-squashed Gaussian policy head: obs -> (mean, log_std) of the pre-tanh Gaussian.
+
+    `log_std` is squashed smoothly into `[log_std_min, log_std_max]` with a rescaled tanh, so it
+    never leaves the range and its gradient never vanishes abruptly (CleanRL's choice).
+    """
+
+    action_size: int
+    hidden_sizes: Sequence[int] = (256, 256)
+    encoder: nn.Module | None = None
+    """obs dict -> (B, F); None: `ConcatEncoder(STATE_KEYS)`."""
+    detach_encoder: bool = False
+    """Stop the actor's gradient at the encoder output (when the critic owns the encoder)."""
+    use_layer_norm: bool = False
+    log_std_min: float = -5.0
+    log_std_max: float = 2.0
+
+    @nn.compact
+    def __call__(self, obs: Mapping[str, jax.Array]) -> tuple[jax.Array, jax.Array]:
+        encoder = self.encoder if self.encoder is not None else ConcatEncoder(name="encoder")
+        features = encoder(obs)
+        if self.detach_encoder:
+            features = jax.lax.stop_gradient(features)
+        x = MLP(self.hidden_sizes, activate_final=True, use_layer_norm=self.use_layer_norm)(
+            features
+        )
+        mean = nn.Dense(self.action_size, kernel_init=default_init(1e-4), name="mean")(x)
+        raw = nn.Dense(self.action_size, kernel_init=default_init(1e-4), name="log_std")(x)
+        log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (
+            jnp.tanh(raw) + 1.0
+        )
+        return mean, log_std
+
+
+class QHead(nn.Module):
+    """One Q function on precomputed features: concat(features, action) -> MLP -> (B,)."""
+
+    hidden_sizes: Sequence[int] = (256, 256)
+    use_layer_norm: bool = False
+
+    @nn.compact
+    def __call__(self, features: jax.Array, action: jax.Array) -> jax.Array:
+        x = jnp.concatenate([features, action], axis=-1)
+        x = MLP(self.hidden_sizes, activate_final=True, use_layer_norm=self.use_layer_norm)(x)
+        return nn.Dense(1, kernel_init=default_init(1.0))(x)[..., 0]
+
+
+class DoubleCritic(nn.Module):
+    """`num_qs` Q functions as one vmapped module over a leading params axis; -> (num_qs, B).
+
+    The encoder runs once and is shared by all heads (params `"encoder"`); the heads' params sit
+    under `"qs"` with a leading axis of size `num_qs`.
+    """
+
+    hidden_sizes: Sequence[int] = (256, 256)
+    num_qs: int = 2
+    encoder: nn.Module | None = None
+    """obs dict -> (B, F); None: `ConcatEncoder(STATE_KEYS)`."""
+    use_layer_norm: bool = False
+
+    @nn.compact
+    def __call__(self, obs: Mapping[str, jax.Array], action: jax.Array) -> jax.Array:
+        encoder = self.encoder if self.encoder is not None else ConcatEncoder(name="encoder")
+        features = encoder(obs)
+        heads = nn.vmap(
+            QHead,
+            variable_axes={"params": 0},
+            split_rngs={"params": True},
+            in_axes=None,
+            out_axes=0,
+            axis_size=self.num_qs,
+        )
+        return heads(self.hidden_sizes, self.use_layer_norm, name="qs")(features, action)
+
+
+# ---- the squashed Gaussian as pure functions -----------------------------------------------------
+
+_HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
+
+
+def gaussian_log_prob(u: jax.Array, mean: jax.Array, log_std: jax.Array) -> jax.Array:
+    """Log-density of a diagonal Gaussian at `u`, summed over the last (action) axis."""
+    z = (u - mean) * jnp.exp(-log_std)
+    return jnp.sum(-0.5 * z**2 - log_std - _HALF_LOG_2PI, axis=-1)
+
+
+def tanh_log_det_jacobian(u: jax.Array) -> jax.Array:
+    """sum_i log(1 - tanh(u_i)^2), written as 2 (log 2 - u - softplus(-2u)) to stay finite."""
+    return jnp.sum(2.0 * (math.log(2.0) - u - jax.nn.softplus(-2.0 * u)), axis=-1)
+
+
+def sample_tanh_gaussian(
+    key: jax.Array, mean: jax.Array, log_std: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    """Reparameterised sample of a = tanh(mean + std * eps) and its log-probability.
+
+    Args:
+        key: PRNG key.
+        mean, log_std: `(B, A)` from `Actor`.
+
+    Returns:
+        action `(B, A)` in (-1, 1); log_prob `(B,)` = log N(u) - sum log(1 - tanh(u)^2).
+    """
+    u = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape, mean.dtype)
+    log_prob = gaussian_log_prob(u, mean, log_std) - tanh_log_det_jacobian(u)
+    return jnp.tanh(u), log_prob
+
+
+def deterministic_action(mean: jax.Array) -> jax.Array:
+    """The squashed mode used for evaluation: tanh(mean)."""
+    return jnp.tanh(mean)

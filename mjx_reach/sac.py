@@ -1,0 +1,390 @@
+"""Soft Actor-Critic with automatic temperature (Haarnoja et al. 2018, "SAC: algorithms and
+applications"), the paper's agent, as pure functions over a `SACState` pytree.
+
+Per gradient step (several per env step, scanned with `jax.lax.scan`):
+
+    critic:      y = r + gamma * (1 - terminal) * (min_i Q'_i(s', a') - alpha * log pi(a'|s')),
+                 a' ~ pi(.|s');  L_Q = sum_i mean_b (Q_i(s, a) - y)^2
+    actor:       L_pi = mean_b (alpha * log pi(a|s) - min_i Q_i(s, a)),  a ~ pi(.|s) (reparam.)
+    temperature: L_alpha = -mean_b log_alpha * sg(log pi(a|s) + target_entropy)
+    target:      theta' <- tau * theta + (1 - tau) * theta'
+
+`terminal` is 1 only at true terminal states; a timeout is not terminal, so the target bootstraps
+through it. Batches may carry a `mask` (1 = use this sample): every mean above is then the
+mask-weighted mean.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from mjx_reach import networks
+
+Batch = Mapping[str, Any]
+"""`obs` and `next_obs` (dicts of (B, ...)), `action` (B, A), `reward` (B,), `terminal` (B,),
+optional `mask` (B,). `update` takes the same with a leading G axis: (G, B, ...)."""
+Metrics = dict[str, jax.Array]
+
+
+@dataclasses.dataclass(frozen=True)
+class SACConfig:
+    """SAC hyperparameters. The default is tuned for many envs on a GPU; `paper()` is the table.
+
+    The default (lr 3e-4, batch 512, 256x256 MLPs, LayerNorm critics, 16 updates per env step)
+    follows what works for SAC at scale (Brax SAC, RLPD): with hundreds of envs per step, large
+    batches and several scanned updates keep the accelerator busy while the replay ratio
+    `updates_per_step * batch_size / num_envs` stays moderate, and LayerNorm keeps critics stable
+    at a high update ratio (RLPD). The paper's lr of 5e-3 is tuned for batch 32 on one env; it is
+    too aggressive for big batches. gamma 0.97 (horizon ~33 control steps, 1.7 s) sits between
+    the paper's 0.95 and the usual 0.99: long enough for a reach of one episode (100 steps), short
+    enough to keep the +100 success bonus from dominating the value scale. These are starting
+    points to be checked by the learning benchmark, not measured optima.
+    """
+
+    gamma: float = 0.97
+    """Discount factor."""
+    tau: float = 0.005
+    """Target network update ratio (Polyak step size)."""
+    actor_lr: float = 3e-4
+    """Adam learning rate of the actor."""
+    critic_lr: float = 3e-4
+    """Adam learning rate of the twin critic."""
+    alpha_lr: float = 1e-4
+    """Adam learning rate of log(alpha)."""
+    init_alpha: float = 0.2
+    """Initial temperature alpha."""
+    autotune_alpha: bool = True
+    """Learn alpha towards `target_entropy`; False keeps alpha at `init_alpha`."""
+    target_entropy: float | None = None
+    """Entropy target of the temperature loss; None means -|A| (the SAC paper's heuristic)."""
+    batch_size: int = 512
+    """Transitions per gradient step (B)."""
+    updates_per_step: int = 16
+    """Gradient steps per env step (G); `update` scans over a (G, B, ...) batch."""
+    buffer_size: int = 1_000_000
+    """Replay capacity in transitions (over all envs)."""
+    min_replay_size: int = 10_000
+    """Transitions collected before the first update."""
+    actor_hidden: tuple[int, ...] = (256, 256)
+    """Hidden layer sizes of the actor MLP."""
+    critic_hidden: tuple[int, ...] = (256, 256)
+    """Hidden layer sizes of each critic MLP."""
+    critic_layer_norm: bool = True
+    """LayerNorm in the critic MLPs."""
+    actor_layer_norm: bool = False
+    """LayerNorm in the actor MLP."""
+    num_qs: int = 2
+    """Critics in the vmapped ensemble; the target and the actor use their minimum."""
+    log_std_min: float = -5.0
+    """Lower end of the actor's log standard deviation (pre-tanh)."""
+    log_std_max: float = 2.0
+    """Upper end of the actor's log standard deviation (pre-tanh)."""
+    max_grad_norm: float | None = None
+    """Clip every gradient to this global norm; None: no clipping."""
+    share_encoder: bool = False
+    """The actor uses the critic's encoder params (copied before each actor step) and does not
+    train them (DrQ/CURL); needs an encoder with params and an actor with `detach_encoder`."""
+
+    @classmethod
+    def paper(cls, **overrides: Any) -> SACConfig:
+        """The paper's table: gamma 0.95, tau 0.005, lr 5e-3 (actor, critic), 1e-4 (alpha),
+        alpha0 0.2, buffer 1e5, batch 32, one update per step. The table gives no network size:
+        256x256 without LayerNorm (the SAC paper's) is assumed."""
+        values = dict(
+            gamma=0.95,
+            tau=0.005,
+            actor_lr=5e-3,
+            critic_lr=5e-3,
+            alpha_lr=1e-4,
+            init_alpha=0.2,
+            batch_size=32,
+            updates_per_step=1,
+            buffer_size=100_000,
+            min_replay_size=1_000,
+            critic_layer_norm=False,
+        )
+        values.update(overrides)
+        return cls(**values)
+
+
+@struct.dataclass
+class SACState:
+    """Everything SAC learns, as plain arrays, plus static networks and config.
+
+    The networks are stored as Linen modules (static; modules with equal fields are equal), and
+    the optimizers are rebuilt from `config`, so two states made by separate `init` calls share
+    one treedef: a jitted `update` does not retrace for a restored or re-created state.
+    """
+
+    actor_params: Any
+    critic_params: Any
+    """Twin critic; leaves under `"qs"` have a leading axis of `num_qs`."""
+    target_critic_params: Any
+    log_alpha: jax.Array
+    """log(temperature), a float32 scalar."""
+    actor_opt_state: optax.OptState
+    critic_opt_state: optax.OptState
+    alpha_opt_state: optax.OptState
+    step: jax.Array
+    """Gradient steps taken (int32)."""
+    config: SACConfig = struct.field(pytree_node=False)
+    actor: networks.Actor = struct.field(pytree_node=False)
+    critic: networks.DoubleCritic = struct.field(pytree_node=False)
+
+    @property
+    def alpha(self) -> jax.Array:
+        """The temperature exp(log_alpha)."""
+        return jnp.exp(self.log_alpha)
+
+    @property
+    def target_entropy(self) -> float:
+        """`config.target_entropy`, or -|A| when it is None."""
+        if self.config.target_entropy is None:
+            return -float(self.actor.action_size)
+        return self.config.target_entropy
+
+
+def _adam(lr: float, max_grad_norm: float | None) -> optax.GradientTransformation:
+    if max_grad_norm is None:
+        return optax.adam(lr)
+    return optax.chain(optax.clip_by_global_norm(max_grad_norm), optax.adam(lr))
+
+
+def make_optimizers(
+    cfg: SACConfig,
+) -> tuple[
+    optax.GradientTransformation, optax.GradientTransformation, optax.GradientTransformation
+]:
+    """Adam for the actor, the critic and log(alpha), built from `cfg` alone."""
+    return (
+        _adam(cfg.actor_lr, cfg.max_grad_norm),
+        _adam(cfg.critic_lr, cfg.max_grad_norm),
+        optax.adam(cfg.alpha_lr),
+    )
+
+
+def make_networks(
+    action_size: int, cfg: SACConfig, encoder: nn.Module | None = None
+) -> tuple[networks.Actor, networks.DoubleCritic]:
+    """Actor and twin critic; `encoder` (obs dict -> (B, F)) is cloned into each, None: state."""
+    actor = networks.Actor(
+        action_size=action_size,
+        hidden_sizes=cfg.actor_hidden,
+        encoder=None if encoder is None else encoder.clone(),
+        detach_encoder=cfg.share_encoder,
+        use_layer_norm=cfg.actor_layer_norm,
+        log_std_min=cfg.log_std_min,
+        log_std_max=cfg.log_std_max,
+    )
+    critic = networks.DoubleCritic(
+        hidden_sizes=cfg.critic_hidden,
+        num_qs=cfg.num_qs,
+        encoder=None if encoder is None else encoder.clone(),
+        use_layer_norm=cfg.critic_layer_norm,
+    )
+    return actor, critic
+
+
+def init(
+    key: jax.Array,
+    obs_example: Mapping[str, jax.Array],
+    action_size: int,
+    cfg: SACConfig = SACConfig(),
+    encoder: nn.Module | None = None,
+) -> SACState:
+    """Fresh SAC state.
+
+    Args:
+        key: PRNG key.
+        obs_example: observation dict with a leading batch axis (any size); only shapes count.
+        action_size: |A|; actions live in [-1, 1].
+        cfg: hyperparameters.
+        encoder: obs dict -> (B, F) features; None: `ConcatEncoder` of `joints` and `target`.
+    """
+    actor, critic = make_networks(action_size, cfg, encoder)
+    actor_key, critic_key = jax.random.split(key)
+    batch = jax.tree.leaves(obs_example)[0].shape[0]
+    action = jnp.zeros((batch, action_size), jnp.float32)
+    actor_params = actor.init(actor_key, obs_example)["params"]
+    critic_params = critic.init(critic_key, obs_example, action)["params"]
+    if cfg.share_encoder:
+        actor_params = _with_critic_encoder(actor_params, critic_params)
+    log_alpha = jnp.asarray(jnp.log(cfg.init_alpha), jnp.float32)
+    actor_tx, critic_tx, alpha_tx = make_optimizers(cfg)
+    return SACState(
+        actor_params=actor_params,
+        critic_params=critic_params,
+        target_critic_params=critic_params,
+        log_alpha=log_alpha,
+        actor_opt_state=actor_tx.init(actor_params),
+        critic_opt_state=critic_tx.init(critic_params),
+        alpha_opt_state=alpha_tx.init(log_alpha),
+        step=jnp.zeros((), jnp.int32),
+        config=cfg,
+        actor=actor,
+        critic=critic,
+    )
+
+
+def _with_critic_encoder(actor_params: Any, critic_params: Any) -> Any:
+    if "encoder" not in critic_params:
+        return actor_params
+    return {**actor_params, "encoder": critic_params["encoder"]}
+
+
+def _masked_mean(x: jax.Array, mask: jax.Array | None) -> jax.Array:
+    if mask is None:
+        return jnp.mean(x)
+    return jnp.sum(x * mask) / jnp.maximum(jnp.sum(mask), 1.0)
+
+
+def _policy(state: SACState, actor_params: Any, obs: Any, key: jax.Array):
+    mean, log_std = state.actor.apply({"params": actor_params}, obs)
+    return networks.sample_tanh_gaussian(key, mean, log_std)
+
+
+def soft_target(state: SACState, batch: Batch, key: jax.Array) -> jax.Array:
+    """Critic target y (B,) = r + gamma (1 - terminal) (min_i Q'_i(s', a') - alpha log pi(a'|s')).
+
+    `key` draws a' ~ pi(.|s') with the current actor; the result carries no gradient.
+    """
+    next_action, next_log_prob = _policy(state, state.actor_params, batch["next_obs"], key)
+    next_q = state.critic.apply(
+        {"params": state.target_critic_params}, batch["next_obs"], next_action
+    )  # (num_qs, B)
+    alpha = state.alpha
+    soft_value = jnp.min(next_q, axis=0) - alpha * next_log_prob
+    not_terminal = 1.0 - batch["terminal"].astype(jnp.float32)
+    y = batch["reward"].astype(jnp.float32) + state.config.gamma * not_terminal * soft_value
+    return jax.lax.stop_gradient(y)
+
+
+def critic_loss(
+    critic_params: Any, state: SACState, batch: Batch, key: jax.Array
+) -> tuple[jax.Array, Metrics]:
+    """Sum over critics of the (masked) mean squared error to `soft_target`."""
+    y = soft_target(state, batch, key)
+    q = state.critic.apply({"params": critic_params}, batch["obs"], batch["action"])
+    mask = batch.get("mask")
+    loss = sum(_masked_mean((q_i - y) ** 2, mask) for q_i in q)
+    return loss, {
+        "train/critic_loss": loss,
+        "train/q_mean": _masked_mean(jnp.mean(q, axis=0), mask),
+        "train/target_q_mean": _masked_mean(y, mask),
+    }
+
+
+def actor_loss(
+    actor_params: Any, state: SACState, batch: Batch, key: jax.Array
+) -> tuple[jax.Array, tuple[Metrics, jax.Array]]:
+    """mean(alpha * log pi(a|s) - min_i Q_i(s, a)), a reparameterised; aux: metrics, log pi (B,)."""
+    action, log_prob = _policy(state, actor_params, batch["obs"], key)
+    q = state.critic.apply({"params": state.critic_params}, batch["obs"], action)
+    alpha = state.alpha
+    mask = batch.get("mask")
+    loss = _masked_mean(alpha * log_prob - jnp.min(q, axis=0), mask)
+    entropy = -_masked_mean(log_prob, mask)
+    return loss, ({"train/actor_loss": loss, "train/entropy": entropy}, log_prob)
+
+
+def temperature_loss(
+    log_alpha: jax.Array,
+    log_prob: jax.Array,
+    target_entropy: jax.Array,
+    mask: jax.Array | None = None,
+) -> tuple[jax.Array, Metrics]:
+    """-mean(log_alpha * sg(log pi + target_entropy)).
+
+    Written on log(alpha), not alpha: the gradient -(log pi + H) is then independent of alpha's
+    scale, so Adam moves log(alpha) at a steady rate (CleanRL's form). Alpha rises when the
+    policy's entropy -log pi is below the target, and falls when above.
+    """
+    gap = jax.lax.stop_gradient(log_prob + target_entropy)
+    loss = -_masked_mean(log_alpha * gap, mask)
+    return loss, {"train/alpha_loss": loss, "train/alpha": jnp.exp(log_alpha)}
+
+
+def _adam_step(
+    tx: optax.GradientTransformation, params: Any, opt_state: optax.OptState, grads: Any
+) -> tuple[Any, optax.OptState]:
+    updates, opt_state = tx.update(grads, opt_state, params)
+    return optax.apply_updates(params, updates), opt_state
+
+
+def gradient_step(state: SACState, batch: Batch, key: jax.Array) -> tuple[SACState, Metrics]:
+    """One SAC gradient step on a (B, ...) batch: critic, actor, temperature, target.
+
+    The actor step sees the updated critic; the temperature step uses the log pi of the actor
+    step's sample (drawn with the second half of `key`).
+    """
+    cfg = state.config
+    actor_tx, critic_tx, alpha_tx = make_optimizers(cfg)
+    critic_key, actor_key = jax.random.split(key)
+
+    grads, metrics = jax.grad(critic_loss, has_aux=True)(
+        state.critic_params, state, batch, critic_key
+    )
+    params, opt_state = _adam_step(critic_tx, state.critic_params, state.critic_opt_state, grads)
+    state = state.replace(critic_params=params, critic_opt_state=opt_state)
+
+    if cfg.share_encoder:
+        state = state.replace(
+            actor_params=_with_critic_encoder(state.actor_params, state.critic_params)
+        )
+    grads, (actor_metrics, log_prob) = jax.grad(actor_loss, has_aux=True)(
+        state.actor_params, state, batch, actor_key
+    )
+    params, opt_state = _adam_step(actor_tx, state.actor_params, state.actor_opt_state, grads)
+    state = state.replace(actor_params=params, actor_opt_state=opt_state)
+    metrics.update(actor_metrics)
+
+    grad, alpha_metrics = jax.grad(temperature_loss, has_aux=True)(
+        state.log_alpha, log_prob, state.target_entropy, batch.get("mask")
+    )
+    if cfg.autotune_alpha:
+        log_alpha, opt_state = _adam_step(alpha_tx, state.log_alpha, state.alpha_opt_state, grad)
+        state = state.replace(log_alpha=log_alpha, alpha_opt_state=opt_state)
+    metrics.update(alpha_metrics)
+    metrics["train/alpha"] = state.alpha
+
+    target = optax.incremental_update(
+        state.critic_params, state.target_critic_params, step_size=cfg.tau
+    )
+    return state.replace(target_critic_params=target, step=state.step + 1), metrics
+
+
+def update(state: SACState, batch: Batch, key: jax.Array) -> tuple[SACState, Metrics]:
+    """G gradient steps, one per slice of the leading axis of `batch` (G, B, ...), by `lax.scan`.
+
+    Returns the new state and the metrics averaged over the G steps.
+    """
+    num_steps = jax.tree.leaves(batch)[0].shape[0]
+    keys = jax.random.split(key, num_steps)
+
+    def body(carry: SACState, xs: tuple[Batch, jax.Array]) -> tuple[SACState, Metrics]:
+        return gradient_step(carry, *xs)
+
+    state, metrics = jax.lax.scan(body, state, (batch, keys))
+    return state, jax.tree.map(jnp.mean, metrics)
+
+
+def select_action(
+    state: SACState, obs: Mapping[str, jax.Array], key: jax.Array, deterministic: bool = False
+) -> jax.Array:
+    """Actions (B, A) in [-1, 1]: a sample of the squashed Gaussian, or tanh(mean).
+
+    `deterministic` is a Python bool (static under `jax.jit`).
+    """
+    mean, log_std = state.actor.apply({"params": state.actor_params}, obs)
+    if deterministic:
+        return networks.deterministic_action(mean)
+    action, _ = networks.sample_tanh_gaussian(key, mean, log_std)
+    return action
