@@ -1,0 +1,252 @@
+"""The jitted training epoch: collect with the SAC policy and update, as one `lax.scan`.
+
+One epoch is `steps_per_epoch` env steps of `num_envs` envs. Each step: the actor picks actions
+(uniform random until the buffer holds `min_replay_size` transitions), the batched env steps,
+the transition slot goes into the replay buffer, and SAC takes `updates_per_step` gradient steps on
+a `(G, B)` sample. Everything the run needs to continue (env states, agent, buffers, PRNG key,
+episode statistics) lives in one `TrainState` pytree, so a checkpoint of it resumes exactly.
+
+Imitation (paper: "Imitation Learning"): `demos` expert episodes are recorded before training and
+either written into the replay buffer (`prefill`, the paper's way) or kept in their own buffer
+sampled at `demo_fraction` of every batch (`separate`, as RLPD does).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from typing import Literal
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from mjx_reach import expert, replay, sac
+from mjx_reach.env import EnvConfig, ReachEnv, State, VecReachEnv
+from mjx_reach.pipelines import Pipeline, get_pipeline
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """How one training run collects, learns and counts. Frozen and JSON-able (checkpoints)."""
+
+    pipeline: str = "state"
+    """Observation route into SAC: `state` (joints + privileged ball position)."""
+    num_envs: int = 16
+    """Envs stepped together."""
+    episodes: int = 1_000
+    """Stop once this many episodes (over all envs, demos not counted) have finished."""
+    steps_per_epoch: int = 100
+    """Env steps per jitted epoch; the host logs and checkpoints between epochs."""
+    demos: int = 0
+    """Expert episodes recorded before training (rounded up to a multiple of `num_envs`)."""
+    demo_mode: Literal["prefill", "separate"] = "prefill"
+    """`prefill`: demos go into the replay buffer; `separate`: their own buffer, sampled at
+    `demo_fraction` of every batch."""
+    demo_fraction: float = 0.25
+    """Share of every batch drawn from the demo buffer in `separate` mode."""
+    success_window: int = 1_000
+    """The reported success rate is over the last this-many finished episodes."""
+    seed: int = 0
+    """PRNG seed of the whole run (env, agent, demos)."""
+
+    def __post_init__(self) -> None:
+        get_pipeline(self.pipeline)
+        for name in ("num_envs", "episodes", "steps_per_epoch", "success_window"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.demos < 0:
+            raise ValueError(f"demos must be >= 0, got {self.demos}")
+        if self.demo_mode not in ("prefill", "separate"):
+            raise ValueError(f"demo_mode must be 'prefill' or 'separate', got {self.demo_mode!r}")
+        if not 0.0 < self.demo_fraction < 1.0:
+            raise ValueError(f"demo_fraction must be in (0, 1), got {self.demo_fraction}")
+
+    @property
+    def demo_envs(self) -> int:
+        """Envs of the demo rollout: `demos` rounded up to a multiple of `num_envs`."""
+        return math.ceil(self.demos / self.num_envs) * self.num_envs
+
+
+@struct.dataclass
+class EpisodeStats:
+    """Outcomes of finished episodes: totals and a ring of the last `window` ones."""
+
+    finished: jax.Array  # () int32, all finished episodes so far
+    successes: jax.Array  # () int32
+    recent: jax.Array  # (window,) float32 success of the latest episodes, ring order
+    recent_distance: jax.Array  # (window,) float32 final tip-ball distance (m)
+
+
+@struct.dataclass
+class TrainState:
+    """Everything a run carries from epoch to epoch (and saves in a checkpoint)."""
+
+    env: State
+    agent: sac.SACState
+    buffer: replay.ReplayBuffer
+    demo_buffer: replay.ReplayBuffer | None
+    stats: EpisodeStats
+    key: jax.Array
+    env_steps: jax.Array  # () int32, env steps taken by each env
+
+
+def _record(stats: EpisodeStats, ended: jax.Array, success: jax.Array, distance: jax.Array):
+    """Push this step's finished episodes (masks over envs) into the stats ring."""
+    window = stats.recent.shape[0]
+    ended = ended > 0
+    # Slot of each finished env in the ring: consecutive after the episodes already recorded.
+    order = jnp.cumsum(ended) - 1
+    slots = jnp.where(ended, (stats.finished + order) % window, window)  # window: dropped
+    recent = stats.recent.at[slots].set(success, mode="drop")
+    recent_distance = stats.recent_distance.at[slots].set(distance, mode="drop")
+    return EpisodeStats(
+        finished=stats.finished + jnp.sum(ended, dtype=jnp.int32),
+        successes=stats.successes + jnp.sum(ended & (success > 0), dtype=jnp.int32),
+        recent=recent,
+        recent_distance=recent_distance,
+    )
+
+
+def success_rate(stats: EpisodeStats) -> jax.Array:
+    """Success rate over the last min(finished, window) episodes (0 before any finished)."""
+    window = stats.recent.shape[0]
+    count = jnp.minimum(stats.finished, window)
+    return jnp.sum(stats.recent) / jnp.maximum(count, 1)
+
+
+def mean_final_distance(stats: EpisodeStats) -> jax.Array:
+    """Mean final tip-ball distance over the same episodes as `success_rate`."""
+    window = stats.recent.shape[0]
+    count = jnp.minimum(stats.finished, window)
+    return jnp.sum(stats.recent_distance) / jnp.maximum(count, 1)
+
+
+@dataclasses.dataclass(frozen=True)
+class Trainer:
+    """The env, pipeline and configs of one run, with its pure `init` and `epoch` functions."""
+
+    config: TrainConfig
+    env_config: EnvConfig
+    sac_config: sac.SACConfig
+
+    @property
+    def pipeline(self) -> Pipeline:
+        return get_pipeline(self.config.pipeline)
+
+    def make_env(self) -> ReachEnv:
+        return ReachEnv(dataclasses.replace(self.env_config, render=self.pipeline.render))
+
+    def init(self, key: jax.Array) -> TrainState:
+        """Fresh run: envs reset, agent initialised, demos (if any) recorded into the buffers."""
+        cfg, pipe = self.config, self.pipeline
+        env = self.make_env()
+        vec = VecReachEnv(env, cfg.num_envs)
+        env_key, agent_key, demo_key, key = jax.random.split(key, 4)
+        env_state = vec.reset(env_key)
+        obs = _select(env_state.obs, pipe.obs_keys)
+        agent = sac.init(
+            agent_key,
+            obs,
+            env.action_size,
+            dataclasses.replace(self.sac_config, share_encoder=pipe.share_encoder),
+            encoder=pipe.make_encoder(),
+        )
+        example = replay.make_step(obs, jnp.zeros((cfg.num_envs, env.action_size)), env_state)
+        buffer = replay.init(example, self.sac_config.buffer_size)
+        demo_buffer = None
+        if cfg.demos:
+            _, trajectory = expert.rollout(env, demo_key, cfg.demo_envs, env.config.episode_length)
+            steps = replay.steps_from_trajectory(trajectory, pipe.obs_keys)
+            if cfg.demo_mode == "separate":
+                capacity = cfg.demo_envs * env.config.episode_length
+                demo_buffer = replay.add_trajectories(replay.init(example, capacity), steps)
+            else:
+                buffer = replay.add_trajectories(buffer, steps)
+        window = cfg.success_window
+        stats = EpisodeStats(
+            finished=jnp.zeros((), jnp.int32),
+            successes=jnp.zeros((), jnp.int32),
+            recent=jnp.zeros((window,), jnp.float32),
+            recent_distance=jnp.zeros((window,), jnp.float32),
+        )
+        return TrainState(
+            env=env_state,
+            agent=agent,
+            buffer=buffer,
+            demo_buffer=demo_buffer,
+            stats=stats,
+            key=key,
+            env_steps=jnp.zeros((), jnp.int32),
+        )
+
+    def make_epoch(self) -> Callable[[TrainState], tuple[TrainState, dict[str, jax.Array]]]:
+        """`epoch(state) -> (state, metrics)`: `steps_per_epoch` collect + update steps (pure)."""
+        cfg, pipe, sac_cfg = self.config, self.pipeline, self.sac_config
+        env = self.make_env()
+        vec = VecReachEnv(env, cfg.num_envs)
+        shape = (sac_cfg.updates_per_step, sac_cfg.batch_size)
+
+        def sample(state: TrainState, key: jax.Array):
+            if state.demo_buffer is None:
+                return replay.sample(state.buffer, key, shape)
+            return replay.sample_mixed(
+                state.buffer, state.demo_buffer, key, shape, cfg.demo_fraction
+            )
+
+        def learn(state: TrainState, key: jax.Array):
+            batch_key, update_key = jax.random.split(key)
+            return sac.update(state.agent, sample(state, batch_key), update_key)
+
+        def skip(state: TrainState, key: jax.Array):
+            metrics = jax.eval_shape(learn, state, key)[1]
+            return state.agent, jax.tree.map(lambda m: jnp.zeros(m.shape, m.dtype), metrics)
+
+        def step(state: TrainState, _) -> tuple[TrainState, dict[str, jax.Array]]:
+            key, act_key, random_key, learn_key = jax.random.split(state.key, 4)
+            obs = _select(state.env.obs, pipe.obs_keys)
+            warm = replay.num_valid(state.buffer) >= sac_cfg.min_replay_size
+            policy_action = sac.select_action(state.agent, obs, act_key)
+            random_action = jax.random.uniform(random_key, policy_action.shape, minval=-1, maxval=1)
+            action = jnp.where(warm, policy_action, random_action)
+            env_state = vec.step(state.env, action)
+            buffer = replay.add(state.buffer, replay.make_step(obs, action, env_state))
+            state = state.replace(env=env_state, buffer=buffer, key=key)
+            agent, metrics = jax.lax.cond(warm, learn, skip, state, learn_key)
+            # An episode ends at a `done` state (reset states are never done).
+            stats = _record(
+                state.stats,
+                env_state.done,
+                env_state.metrics["reached"],
+                env_state.metrics["distance"],
+            )
+            metrics = {
+                **metrics,
+                "env/reward": jnp.mean(env_state.reward),
+                "env/distance": jnp.mean(env_state.metrics["distance"]),
+                "train/updating": warm.astype(jnp.float32),
+            }
+            state = state.replace(agent=agent, stats=stats, env_steps=state.env_steps + 1)
+            return state, metrics
+
+        def epoch(state: TrainState) -> tuple[TrainState, dict[str, jax.Array]]:
+            state, metrics = jax.lax.scan(step, state, None, length=cfg.steps_per_epoch)
+            metrics = jax.tree.map(jnp.mean, metrics)
+            metrics.update(
+                {
+                    "episode/success_rate": success_rate(state.stats),
+                    "episode/final_distance": mean_final_distance(state.stats),
+                    "env/nan_resets": jnp.sum(state.env.metrics["nan_resets"]),
+                    "episodes": state.stats.finished,
+                    "env_steps": state.env_steps * cfg.num_envs,
+                    "train/buffer_transitions": replay.num_valid(state.buffer),
+                }
+            )
+            return state, metrics
+
+        return epoch
+
+
+def _select(obs: dict[str, jax.Array], keys: tuple[str, ...]) -> dict[str, jax.Array]:
+    return {k: obs[k] for k in keys}
