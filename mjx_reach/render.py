@@ -1,0 +1,568 @@
+"""Batched analytic ray caster for MJX scenes made of primitive geoms, in pure JAX.
+
+One primary ray per pixel, intersected in closed form with every rendered geom (plane, sphere,
+capsule, ellipsoid, cylinder, box); the nearest hit wins. Each pixel gets a geom id (segmentation),
+a depth and a Lambert-shaded colour. Everything is elementwise over `(C, H, W)` pixel arrays with
+static shapes, so it jits, vmaps over environments and fuses into one XLA loop per camera.
+
+Conventions (MuJoCo's):
+- A camera looks along its local -z, y up, x right; `cam_fovy` is the vertical field of view.
+  Pixel (row v, col u) is the ray through `((u + 0.5) - W/2, H/2 - (v + 0.5), -f)` with
+  `f = (H/2) / tan(fovy/2)`; row 0 is the top of the image, as `mujoco.Renderer` gives.
+- The ray direction is scaled so its camera-frame z is -1; the ray parameter `t` of a hit is
+  then the distance along the camera's -z axis, which is MuJoCo's (planar) depth. Hits nearer
+  than `znear` are discarded, as the OpenGL near plane does; misses get depth `zfar`
+  (`m.vis.map.znear/zfar * m.stat.extent`, what `mujoco.Renderer` reports).
+- Hits on the inside of a geom (camera inside it) are dropped, like MuJoCo's back-face culling;
+  planes are seen from both sides, as MuJoCo's OpenGL renderer draws them.
+- Geoms are rendered if their alpha is > 0 and their group is 0, 1 or 2 (MuJoCo's default
+  `geomgroup`). The colour is the geom's rgba, or its material's if the geom rgba is the default
+  (MuJoCo's rule). Alpha is otherwise ignored (opaque). Sites are not drawn.
+
+Shading: `rgb = clip(colour * (ambient + diffuse * max(n . l, 0)))` with `l` the direction towards
+the model's first directional light on the world body and `ambient` the headlight ambient plus the
+lights' ambient. No shadows, no specular, no headlight diffuse. Misses get `BACKGROUND`.
+
+Per pixel and geom the hot loop does the ray's rotation into the geom frame (6 FMAs: the
+direction's camera z is the constant -1), the closed-form test, and one integer `min` of a packed
+key `[t's float bits above znear's | Lambert term | geom index]` (positive floats order like their
+bits), so the loop carries one uint32 per pixel and the colour is gathered once at the end. Depth
+keeps 32 - LAM_BITS - id_bits bits above znear's: 16 mantissa bits for this scene (relative error
+< 1e-5). Per-(camera, geom) constants (`M = R_geom^T R_cam`, the camera origin and the light in
+the geom frame, offsets) are computed once per env and packed into one `(C, K)` array. Cameras go
+through a `lax.map`, so the geom loop is one fused XLA loop per camera with one output.
+There are no per-geom early outs: in a dense, vectorised program they become selects and save
+no work, so the per-test arithmetic is kept minimal instead.
+
+`make_batch_renderer(..., backend="warp")` instead calls MJX's Warp batch renderer
+(`mjx.render_with_segmentation`) and converts its output to the same `Frames` layout.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+from mujoco import mjx
+
+PLANE = int(mujoco.mjtGeom.mjGEOM_PLANE)
+SPHERE = int(mujoco.mjtGeom.mjGEOM_SPHERE)
+CAPSULE = int(mujoco.mjtGeom.mjGEOM_CAPSULE)
+ELLIPSOID = int(mujoco.mjtGeom.mjGEOM_ELLIPSOID)
+CYLINDER = int(mujoco.mjtGeom.mjGEOM_CYLINDER)
+BOX = int(mujoco.mjtGeom.mjGEOM_BOX)
+SUPPORTED_TYPES = (PLANE, SPHERE, CAPSULE, ELLIPSOID, CYLINDER, BOX)
+# Order of the unrolled geom loop: grouped by type so similar code sits together.
+_TYPE_ORDER = (PLANE, BOX, CAPSULE, CYLINDER, ELLIPSOID, SPHERE)
+
+BACKGROUND = (0.62, 0.70, 0.80)
+VISIBLE_GROUPS = (0, 1, 2)
+DEFAULT_CAMERAS = ("front", "wrist")
+LAM_BITS = 8  # precision of the Lambert term in the packed hit key
+_DEFAULT_RGBA = (0.5, 0.5, 0.5, 1.0)
+
+
+@struct.dataclass
+class Scene:
+    """Static per-model render data (built once by `make_scene`).
+
+    The geom table and camera ids are Python metadata (static under jit), so the geom loop
+    unrolls at trace time and sizes become compile-time constants.
+    """
+
+    ray_x: jax.Array  # (C, H, W) camera-frame ray x per pixel; the ray's z is -1.
+    ray_y: jax.Array  # (C, H, W) camera-frame ray y per pixel.
+    colour: jax.Array  # (2**id_bits, 3) float32 rgb per rendered index; background elsewhere.
+    seg_ids: jax.Array  # (2**id_bits,) int32 geom id per rendered index; -1 elsewhere.
+    ambient: jax.Array  # (3,) float32
+    diffuse: jax.Array  # (3,) float32
+    width: int = struct.field(pytree_node=False)
+    height: int = struct.field(pytree_node=False)
+    cam_ids: tuple[int, ...] = struct.field(pytree_node=False)  # (C,) model camera ids
+    geom_ids: tuple[int, ...] = struct.field(pytree_node=False)  # rendered geoms, loop order
+    geom_type: tuple[int, ...] = struct.field(pytree_node=False)  # mjtGeom per rendered geom
+    geom_size: tuple[tuple[float, float, float], ...] = struct.field(pytree_node=False)
+    light_dir: tuple[float, float, float] = struct.field(pytree_node=False)  # world, to light
+    znear: float = struct.field(pytree_node=False)
+    zfar: float = struct.field(pytree_node=False)
+    id_bits: int = struct.field(pytree_node=False)  # bits of the rendered index in the key
+
+
+@struct.dataclass
+class Frames:
+    """Rendered images of C cameras (a leading batch axis B when batched).
+
+    rgb: (C, H, W, 3) uint8; depth: (C, H, W) float32 distance along the camera's -z axis, like
+    MuJoCo's depth (`zfar` where nothing is hit; relative precision ~1e-5 with the "jax"
+    backend); seg: (C, H, W) int32 geom id, -1 where nothing is hit.
+    """
+
+    rgb: jax.Array
+    depth: jax.Array
+    seg: jax.Array
+
+
+def _geom_colour(m: mujoco.MjModel, i: int) -> np.ndarray:
+    """MuJoCo's rule: a geom rgba other than the default wins over the material's."""
+    rgba, matid = np.asarray(m.geom_rgba[i], np.float64), int(m.geom_matid[i])
+    if matid >= 0 and np.allclose(rgba, _DEFAULT_RGBA):
+        return np.asarray(m.mat_rgba[matid], np.float64)
+    return rgba
+
+
+def _light(m: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(direction towards the light, diffuse, ambient) from the model's lights."""
+    ambient = np.asarray(m.vis.headlight.ambient, np.float64).copy()
+    to_light, diffuse = np.array([0.0, 0.0, 1.0]), np.zeros(3)
+    found = False
+    for i in range(m.nlight):
+        if not m.light_active[i]:
+            continue
+        ambient += m.light_ambient[i]
+        directional = int(m.light_type[i]) == int(mujoco.mjtLightType.mjLIGHT_DIRECTIONAL)
+        if directional and int(m.light_bodyid[i]) == 0 and not found:
+            d = np.asarray(m.light_dir[i], np.float64)
+            to_light, diffuse, found = -d / np.linalg.norm(d), np.asarray(m.light_diffuse[i]), True
+    if not found:  # No world directional light: light from straight above with the headlight.
+        diffuse = np.asarray(m.vis.headlight.diffuse, np.float64)
+    return to_light, diffuse, ambient
+
+
+def make_scene(
+    mj_model: mujoco.MjModel,
+    width: int,
+    height: int,
+    cameras: Sequence[str] = DEFAULT_CAMERAS,
+) -> Scene:
+    """Build the static render data of a model for `width x height` images of `cameras`."""
+    m = mj_model
+    cam_ids = []
+    for name in cameras:
+        cid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, name)
+        if cid < 0:
+            raise ValueError(f"camera {name!r} not in the model")
+        if int(m.cam_projection[cid]) != 0 or np.any(m.cam_sensorsize[cid] > 0):
+            raise NotImplementedError(f"camera {name!r}: only fovy perspective cameras")
+        cam_ids.append(cid)
+
+    # Pixel rays in the camera frame, scaled to z = -1: (u + 0.5 - W/2) / f, (H/2 - v - 0.5) / f.
+    u = np.arange(width, dtype=np.float64) + 0.5 - width / 2
+    v = height / 2 - (np.arange(height, dtype=np.float64) + 0.5)
+    ray_x, ray_y = [], []
+    for cid in cam_ids:
+        f = (height / 2) / math.tan(math.radians(float(m.cam_fovy[cid])) / 2)
+        ray_x.append(np.broadcast_to(u[None, :] / f, (height, width)))
+        ray_y.append(np.broadcast_to(v[:, None] / f, (height, width)))
+
+    rendered = []
+    for i in range(m.ngeom):
+        if _geom_colour(m, i)[3] <= 0 or int(m.geom_group[i]) not in VISIBLE_GROUPS:
+            continue
+        if int(m.geom_type[i]) not in SUPPORTED_TYPES:
+            name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, i)
+            raise NotImplementedError(f"geom {name!r}: type {int(m.geom_type[i])} not supported")
+        rendered.append(i)
+    rendered.sort(key=lambda i: (_TYPE_ORDER.index(int(m.geom_type[i])), i))
+
+    id_bits = max(1, math.ceil(math.log2(len(rendered) + 1)))  # an index is left for "miss"
+    if id_bits + LAM_BITS > 16:
+        raise NotImplementedError(f"{len(rendered)} rendered geoms: at most 255")
+    colour = np.tile(np.asarray(BACKGROUND), (1 << id_bits, 1))
+    seg_ids = np.full(1 << id_bits, -1, np.int32)
+    for j, i in enumerate(rendered):
+        colour[j], seg_ids[j] = _geom_colour(m, i)[:3], i
+    to_light, diffuse, ambient = _light(m)
+    extent = float(m.stat.extent)
+    return Scene(
+        ray_x=jnp.asarray(np.stack(ray_x), jnp.float32),
+        ray_y=jnp.asarray(np.stack(ray_y), jnp.float32),
+        colour=jnp.asarray(colour, jnp.float32),
+        seg_ids=jnp.asarray(seg_ids),
+        ambient=jnp.asarray(ambient, jnp.float32),
+        diffuse=jnp.asarray(diffuse, jnp.float32),
+        width=int(width),
+        height=int(height),
+        cam_ids=tuple(cam_ids),
+        geom_ids=tuple(rendered),
+        geom_type=tuple(int(m.geom_type[i]) for i in rendered),
+        geom_size=tuple(tuple(float(s) for s in m.geom_size[i]) for i in rendered),
+        light_dir=tuple(float(x) for x in to_light),
+        znear=float(m.vis.map.znear) * extent,
+        zfar=float(m.vis.map.zfar) * extent,
+        id_bits=id_bits,
+    )
+
+
+def _geom_coefs(scene: Scene, data: mjx.Data) -> tuple[jax.Array, list[list[int]]]:
+    """Per-(camera, geom) constants of the pixel loop, packed into one array.
+
+    Returns:
+      k: (C, K) float32; slots[g]: the columns of rendered geom g, in the order its test reads
+      them. Everything derived from the poses is computed here once, not per pixel.
+    """
+    gids = jnp.asarray(scene.geom_ids)
+    cids = jnp.asarray(scene.cam_ids)
+    r_g, p_g = data.geom_xmat[gids], data.geom_xpos[gids]  # (G, 3, 3), (G, 3)
+    r_c, p_c = data.cam_xmat[cids], data.cam_xpos[cids]  # (C, 3, 3), (C, 3)
+    light = jnp.asarray(scene.light_dir, jnp.float32)
+
+    # Geom frame: d_local = M @ d_cam with M = R_g^T R_c; o = camera origin; l = light.
+    rel = p_c[:, None, :] - p_g[None, :, :]  # (C, G, 3) geom -> camera, world frame
+    m = jnp.einsum("gki,ckj->cgij", r_g, r_c)  # (C, G, 3, 3)
+    o = jnp.einsum("gki,cgk->cgi", r_g, rel)  # (C, G, 3)
+    l_g = jnp.einsum("gki,k->gi", r_g, light)  # (G, 3)
+    # Camera frame (spheres): centre and light.
+    c_c = -jnp.einsum("cki,cgk->cgi", r_c, rel)  # (C, G, 3)
+    l_c = jnp.einsum("cki,k->ci", r_c, light)  # (C, 3)
+    ones = jnp.ones(m.shape[:1], jnp.float32)
+
+    cols: list[jax.Array] = []
+    slots: list[list[int]] = []
+
+    def add(*xs: jax.Array) -> None:
+        slots[-1].extend(range(len(cols), len(cols) + len(xs)))
+        cols.extend(xs)
+
+    for g, (gtype, size) in enumerate(zip(scene.geom_type, scene.geom_size, strict=True)):
+        slots.append([])
+        if gtype == SPHERE:
+            r = size[0]
+            c, lc = c_c[:, g], l_c
+            add(c[:, 0], c[:, 1], -c[:, 2], jnp.sum(c * c, axis=1) - r * r)
+            add(lc[:, 0] / r, lc[:, 1] / r, -lc[:, 2] / r, jnp.sum(c * lc, axis=1) / r)
+            continue
+        mg, og, lg = m[:, g], o[:, g], l_g[g][None, :] * ones[:, None]  # (C,3,3) (C,3) (C,3)
+        if gtype == ELLIPSOID:  # a unit sphere in coordinates scaled by 1 / size
+            inv = 1.0 / np.asarray(size, np.float32)
+            mg, og, lg = mg * inv[None, :, None], og * inv[None, :], lg * inv[None, :]
+        add(*(mg[:, i, j] for i in range(3) for j in range(3)))
+        if gtype == PLANE:
+            add(og[:, 0], og[:, 1], og[:, 2], lg[:, 2])
+        elif gtype == BOX:
+            add(*(-size[i] - og[:, i] for i in range(3)), *(size[i] - og[:, i] for i in range(3)))
+            add(lg[:, 0], lg[:, 1], lg[:, 2])
+        elif gtype == CAPSULE:
+            r = size[0]
+            add(og[:, 0], og[:, 1], og[:, 2], lg[:, 0] / r, lg[:, 1] / r, lg[:, 2] / r)
+            add(og[:, 0] ** 2 + og[:, 1] ** 2 - r * r)
+        elif gtype == CYLINDER:
+            r, h = size[0], size[1]
+            add(og[:, 0], og[:, 1], lg[:, 0] / r, lg[:, 1] / r, lg[:, 2])
+            add(og[:, 0] ** 2 + og[:, 1] ** 2 - r * r, -h - og[:, 2], h - og[:, 2])
+        else:  # ELLIPSOID
+            add(og[:, 0], og[:, 1], og[:, 2], lg[:, 0], lg[:, 1], lg[:, 2])
+            add(jnp.sum(og * og, axis=1) - 1.0)
+    return jnp.stack(cols, axis=1), slots
+
+
+def render(scene: Scene, data: mjx.Data) -> Frames:
+    """Render the scene's cameras for one env.
+
+    Args:
+      scene: from `make_scene`.
+      data: one env's `mjx.Data` with `geom_xpos (ngeom, 3)`, `geom_xmat (ngeom, 3, 3)`,
+        `cam_xpos (ncam, 3)`, `cam_xmat (ncam, 3, 3)` up to date (after `mjx.kinematics` and
+        `mjx.camlight`, or `mjx.forward`). vmap it for a batch.
+
+    Returns:
+      Frames with rgb (C, H, W, 3) uint8, depth (C, H, W) float32, seg (C, H, W) int32.
+    """
+    k, slots = _geom_coefs(scene, data)
+    # One camera at a time: the loop's output is materialised once, so XLA fuses the whole geom
+    # loop into one kernel per camera instead of re-evaluating it inside each output's fusion
+    # (depth, seg and 3 rgb channels: 5x the work on CPU).
+    best = jax.lax.map(lambda a: _nearest_key(scene, slots, *a), (k, scene.ray_x, scene.ray_y))
+    low, base, shift = _key_layout(scene)
+
+    # Decode; colour and id gathered once from small tables.
+    idx = best & ((1 << scene.id_bits) - 1)
+    hit_any = idx != (1 << scene.id_bits) - 1
+    half = (1 << shift) >> 1  # decode t to the middle of its truncated interval
+    t = jax.lax.bitcast_convert_type(((best >> low) << shift) + (base + half), jnp.float32)
+    depth = jnp.where(hit_any, t, scene.zfar)
+    lam = ((best >> scene.id_bits) & ((1 << LAM_BITS) - 1)).astype(jnp.float32)
+    lam = lam / float((1 << LAM_BITS) - 1)
+    shade = scene.ambient + scene.diffuse * lam[..., None]
+    shade = jnp.where(hit_any[..., None], shade, 1.0)
+    rgb = jnp.clip(scene.colour[idx] * shade, 0.0, 1.0)
+    rgb = (rgb * 255.0 + 0.5).astype(jnp.uint8)
+    return Frames(rgb=rgb, depth=depth, seg=scene.seg_ids[idx])
+
+
+def _nearest_key(
+    scene: Scene, slots: list[list[int]], k: jax.Array, x: jax.Array, y: jax.Array
+) -> jax.Array:
+    """Packed key of the nearest hit per pixel of one camera.
+
+    Args:
+      slots, k: from `_geom_coefs`, k for one camera: (K,); x, y: (H, W) its pixel rays.
+
+    Returns:
+      (H, W) uint32 keys `[ t's float bits above znear's | Lambert (LAM_BITS) | index ]`:
+      positive floats order like their bit patterns, so the minimum key is the nearest hit and
+      the loop carries one integer per pixel with one `min` per geom. A miss is all ones.
+    """
+    low, base, shift = _key_layout(scene)
+    far_key = np.uint32(0xFFFFFFFF)
+    lam_scale = float((1 << LAM_BITS) - 1)
+    best = jnp.full(x.shape, far_key, jnp.uint32)
+    for g, (gtype, size) in enumerate(zip(scene.geom_type, scene.geom_size, strict=True)):
+        q = [k[i] for i in slots[g]]  # scalars
+        if gtype == SPHERE:
+            t, hit, lam = _sphere(x, y, q)
+        else:
+            # Ray direction in the geom frame: M @ (x, y, -1).
+            dx = q[0] * x + q[1] * y - q[2]
+            dy = q[3] * x + q[4] * y - q[5]
+            dz = q[6] * x + q[7] * y - q[8]
+            fn = {PLANE: _plane, BOX: _box, CAPSULE: _capsule, CYLINDER: _cylinder}
+            t, hit, lam = fn.get(gtype, _ellipsoid)(dx, dy, dz, q[9:], size)
+        lam_q = (jnp.clip(lam, 0.0, 1.0) * lam_scale + 0.5).astype(jnp.uint32)
+        t_bits = (jax.lax.bitcast_convert_type(t, jnp.uint32) - base) >> shift
+        key = (t_bits << low) | (lam_q << scene.id_bits) | g
+        valid = hit & (t > scene.znear) & (t < scene.zfar)
+        best = jnp.minimum(best, jnp.where(valid, key, far_key))
+    return best
+
+
+def _float_bits(v: float) -> int:
+    return int(np.asarray(v, np.float32).view(np.int32))
+
+
+def _key_layout(scene: Scene) -> tuple[int, int, int]:
+    """(low, base, shift) of the packed key: t's float bits minus `base` (znear's), shifted right
+    by `shift` to fit the 32 - low bits above the Lambert term and the index."""
+    low = scene.id_bits + LAM_BITS
+    base = _float_bits(scene.znear)
+    span = _float_bits(scene.zfar) - base
+    return low, base, max(0, span.bit_length() - (32 - low))
+
+
+def _sphere(x, y, q):
+    """Sphere in the camera frame. q: c_x, c_y, -c_z, |c|^2 - r^2, l_x/r, l_y/r, -l_z/r, c.l/r."""
+    cx, cy, mcz, cc, lx, ly, mlz, cl = q
+    dd = x * x + y * y + 1.0  # |d|^2
+    b = cx * x + cy * y + mcz  # d . c
+    disc = b * b - dd * cc
+    t = (b - jnp.sqrt(jnp.maximum(disc, 0.0))) / dd
+    lam = t * (lx * x + ly * y + mlz) - cl  # n . l with n = (t d - c) / r
+    return t, disc >= 0.0, lam
+
+
+def _plane(dx, dy, dz, q, size):
+    """Plane z = 0 of the geom frame, finite where size > 0, seen from both sides (as MuJoCo's
+    OpenGL renderer draws it; its ray rule `mj_ray` only sees the +z side). q: o, l_z."""
+    ox, oy, oz, lz = q
+    t = -oz / dz
+    hit = t > 0.0
+    if size[0] > 0:
+        hit &= jnp.abs(ox + t * dx) <= size[0]
+    if size[1] > 0:
+        hit &= jnp.abs(oy + t * dy) <= size[1]
+    return t, hit, jnp.where(dz < 0.0, lz, -lz)  # the side facing the camera is lit
+
+
+def _slab(d, k_lo, k_hi):
+    """Entry and exit t of the slab lo <= o + t d <= hi, given k_lo = lo - o, k_hi = hi - o."""
+    inv = 1.0 / d
+    ta, tb = k_lo * inv, k_hi * inv
+    return jnp.minimum(ta, tb), jnp.maximum(ta, tb)
+
+
+def _box(dx, dy, dz, q, size):
+    """Box of half-sizes `size` centred in the geom frame. q: -s - o (3), s - o (3), l (3)."""
+    nx, fx = _slab(dx, q[0], q[3])
+    ny, fy = _slab(dy, q[1], q[4])
+    nz, fz = _slab(dz, q[2], q[5])
+    lx, ly, lz = q[6:9]
+    t = jnp.maximum(jnp.maximum(nx, ny), nz)
+    t_out = jnp.minimum(jnp.minimum(fx, fy), fz)
+    # The entry face is the slab entered last; its outward normal is -sign(d) along that axis.
+    lam = jnp.where(
+        nx >= jnp.maximum(ny, nz),
+        jnp.where(dx < 0, lx, -lx),
+        jnp.where(ny >= nz, jnp.where(dy < 0, ly, -ly), jnp.where(dz < 0, lz, -lz)),
+    )
+    return t, t <= t_out, lam
+
+
+def _capsule(dx, dy, dz, q, size):
+    """Capsule of radius size[0], half-length size[1] along z. q: o (3), l / r (3), c_cyl."""
+    ox, oy, oz, lx, ly, lz, c_cyl = q
+    h = size[1]
+    # Infinite cylinder x^2 + y^2 = r^2: missing it means missing the capsule.
+    a = dx * dx + dy * dy
+    b = ox * dx + oy * dy
+    disc = b * b - a * c_cyl
+    t_cyl = (-b - jnp.sqrt(jnp.maximum(disc, 0.0))) / a
+    z = oz + t_cyl * dz
+    # The first hit is on the sphere of radius r centred on the axis at zc = clip(z): past an end
+    # of the side it is that end's cap; on the side it touches the ray at the cylinder hit too
+    # (the sphere lies inside the cylinder), so one formula serves both and t_cyl has one use.
+    zc = jnp.clip(z, -h, h)
+    ocz = oz - zc
+    bs = b + ocz * dz
+    dd = a + dz * dz
+    disc_s = bs * bs - dd * (c_cyl + ocz * ocz)
+    t = (-bs - jnp.sqrt(jnp.maximum(disc_s, 0.0))) / dd
+    hit = (disc >= 0.0) & (disc_s >= 0.0)
+    # n = (p - (0, 0, zc)) / r at p = o + t d.
+    lam = (ox + t * dx) * lx + (oy + t * dy) * ly + (ocz + t * dz) * lz
+    return t, hit, lam
+
+
+def _cylinder(dx, dy, dz, q, size):
+    """Cylinder of radius size[0], half-height size[1] along z.
+
+    q: o_x, o_y, l_x / r, l_y / r, l_z, c_cyl, -h - o_z, h - o_z.
+    """
+    ox, oy, lx, ly, lz, c_cyl, k_lo, k_hi = q
+    a = dx * dx + dy * dy
+    b = ox * dx + oy * dy
+    disc = b * b - a * c_cyl
+    sq = jnp.sqrt(jnp.maximum(disc, 0.0))
+    t_in, t_out = (-b - sq) / a, (-b + sq) / a
+    s_in, s_out = _slab(dz, k_lo, k_hi)
+    t = jnp.maximum(t_in, s_in)
+    hit = (disc >= 0.0) & (t <= jnp.minimum(t_out, s_out))
+    lam_side = (ox + t * dx) * lx + (oy + t * dy) * ly
+    lam = jnp.where(t_in >= s_in, lam_side, jnp.where(dz < 0, lz, -lz))
+    return t, hit, lam
+
+
+def _ellipsoid(dx, dy, dz, q, size):
+    """Ellipsoid as a unit sphere in coordinates scaled by 1 / size (folded into M and o).
+
+    q: o' (3), l / size (3), |o'|^2 - 1.
+    """
+    ox, oy, oz, lx, ly, lz, c = q
+    dd = dx * dx + dy * dy + dz * dz
+    b = ox * dx + oy * dy + oz * dz
+    disc = b * b - dd * c
+    t = (-b - jnp.sqrt(jnp.maximum(disc, 0.0))) / dd
+    px, py, pz = ox + t * dx, oy + t * dy, oz + t * dz
+    # The normal is along p' / size.
+    nx, ny, nz = px / size[0], py / size[1], pz / size[2]
+    lam = (px * lx + py * ly + pz * lz) * jax.lax.rsqrt(nx * nx + ny * ny + nz * nz)
+    return t, disc >= 0.0, lam
+
+
+def make_batch_renderer(
+    mj_model: mujoco.MjModel,
+    width: int,
+    height: int,
+    batch_size: int,
+    backend: str = "jax",
+    cameras: Sequence[str] = DEFAULT_CAMERAS,
+) -> Callable[[mjx.Data], Frames]:
+    """A renderer for a batch of `batch_size` envs' `mjx.Data` (leading axis B).
+
+    Args:
+      mj_model: the MuJoCo model.
+      width, height: image size in pixels.
+      batch_size: B. The "jax" backend works for any B; "warp" is built for exactly B worlds.
+      backend: "jax" (`jax.vmap(render)`, this module's caster) or "warp" (MJX's Warp batch
+        renderer, needs `warp-lang`).
+      cameras: camera names, in output order.
+
+    Returns:
+      `fn(data) -> Frames` with rgb (B, C, H, W, 3) uint8, depth (B, C, H, W) float32 and
+      seg (B, C, H, W) int32, for batched JAX-impl `mjx.Data` (poses up to date). Not jitted:
+      call it inside your jitted step, or wrap it in `jax.jit`.
+    """
+    if backend == "jax":
+        scene = make_scene(mj_model, width, height, cameras)
+        return jax.vmap(lambda d: render(scene, d))
+    if backend == "warp":
+        return _make_warp_renderer(mj_model, width, height, batch_size, cameras)
+    raise ValueError(f"backend must be 'jax' or 'warp', got {backend!r}")
+
+
+_WARP_CONTEXTS: list = []
+
+
+def _make_warp_renderer(
+    m: mujoco.MjModel, width: int, height: int, batch_size: int, cameras: Sequence[str]
+) -> Callable[[mjx.Data], Frames]:
+    """MJX's Warp batch renderer, converted to `Frames` (same camera and row order, depth, ids)."""
+    try:
+        import mujoco.mjx.warp as mjxw
+        import warp  # noqa: F401
+    except ImportError as e:
+        raise ImportError('backend="warp" needs warp-lang: pip install -e ".[warp]"') from e
+    if not mjxw.WARP_INSTALLED:
+        raise ImportError('backend="warp" needs a working warp-lang: pip install -e ".[warp]"')
+
+    scene = make_scene(m, width, height, cameras)
+    m_warp = mjx.put_model(m, impl="warp")
+    rc = mjx.create_render_context(
+        m,
+        nworld=batch_size,
+        cam_res=(width, height),
+        render_rgb=True,
+        render_depth=True,
+        render_seg=True,
+        use_textures=False,
+        use_shadows=False,
+        enabled_geom_groups=list(VISIBLE_GROUPS),
+        cam_active=list(cameras),
+        background_color=(*BACKGROUND, 1.0),
+    )
+    ctx = rc.pytree()
+    n_pix = width * height
+    rgb_adr = [int(a) for a in rc.rgb_adr.numpy()]
+    depth_adr = [int(a) for a in rc.depth_adr.numpy()]
+    seg_adr = [int(a) for a in rc.seg_adr.numpy()]
+
+    # Warp Data for B worlds; only the poses read by the renderer are replaced at each call.
+    # Lights on the world body are static, so their world pose comes from one mj_forward.
+    mj_data = mujoco.MjData(m)
+    mujoco.mj_forward(m, mj_data)
+    template = jax.vmap(lambda _: mjx.make_data(m, impl="warp"))(jnp.arange(batch_size))
+    template = template.tree_replace(
+        {
+            "_impl.light_xpos": jnp.broadcast_to(
+                jnp.asarray(mj_data.light_xpos, jnp.float32), template._impl.light_xpos.shape
+            ),
+            "_impl.light_xdir": jnp.broadcast_to(
+                jnp.asarray(mj_data.light_xdir, jnp.float32), template._impl.light_xdir.shape
+            ),
+        }
+    )
+
+    def fn(data: mjx.Data) -> Frames:
+        d = template.replace(
+            geom_xpos=data.geom_xpos,
+            geom_xmat=data.geom_xmat,
+            cam_xpos=data.cam_xpos,
+            cam_xmat=data.cam_xmat,
+        )
+        d = mjx.refit_bvh(m_warp, d, ctx)
+        rgb_p, depth_p, seg_p, _ = mjx.render_with_segmentation(m_warp, d, ctx)
+
+        def take(x, adr):  # (B, n_total, ...) -> (B, H, W, ...) for one camera
+            x = jax.lax.slice_in_dim(x, adr, adr + n_pix, axis=1)
+            return x.reshape((x.shape[0], height, width) + x.shape[2:])
+
+        rgb, depth, seg = [], [], []
+        for c in range(len(cameras)):
+            packed = take(rgb_p, rgb_adr[c])  # uint32: r in bits 16-23, g 8-15, b 0-7
+            rgb.append(
+                jnp.stack([(packed >> s) & 0xFF for s in (16, 8, 0)], axis=-1).astype(jnp.uint8)
+            )
+            seg_c = take(seg_p, seg_adr[c])[..., 0].astype(jnp.int32)
+            seg.append(seg_c)
+            depth.append(jnp.where(seg_c >= 0, take(depth_p, depth_adr[c]), scene.zfar))
+        return Frames(
+            rgb=jnp.stack(rgb, axis=1), depth=jnp.stack(depth, axis=1), seg=jnp.stack(seg, axis=1)
+        )
+
+    # Warp frees a context's buffers when the Python object dies, even while an asynchronously
+    # dispatched render still needs them: keep every context for the life of the process.
+    _WARP_CONTEXTS.append(rc)
+    return fn
