@@ -1,0 +1,528 @@
+"""Checkpoints of the training state with their config, over Orbax's `CheckpointManager`.
+
+A shell helper (it does I/O). One checkpoint is one training step's state pytree (nested
+`flax.struct` dataclasses, dicts, lists of jax/numpy arrays: params, optimiser states, typed PRNG
+keys, large uint8 replay buffers) saved with the run's config as JSON beside it, so that eval can
+read the config first, build an abstract state from it, then restore into that.
+
+Layout of a run directory (see `prepare_run_dir`)::
+
+    <logdir>/
+      .mjx_reach_run           marker: this directory is a run directory (may be cleared)
+      metrics.csv, events.*    logs (`mjx_reach.logs`)
+      checkpoints/             `checkpoint_dir(logdir)`: the directory every function here takes
+        <step>/                one checkpoint, e.g. checkpoints/20000/
+          state/               the pytree (Orbax StandardSave: OCDBT/zarr, zstd-compressed)
+          config/metadata      the config dict as JSON (Orbax JsonSave)
+        <step>.orbax-checkpoint-tmp-*   a save in progress or interrupted: ignored
+
+Notes on Orbax 0.12.8 that this module relies on or guards against:
+
+- Typed PRNG key arrays (`jax.random.key`, any impl) are saved natively: Orbax writes their
+  `key_data` and records the impl, and restores a typed key even into a
+  `ocp.utils.to_shape_dtype_struct` target (which itself shows a key as `uint32 (..., 2)`). If that
+  record is lost but the target says "key" (`abstract_state` keeps key dtypes), the raw `uint32`
+  data is wrapped back with the target's impl here.
+- Orbax casts silently when the target's dtype differs from the stored one, and silently skips a
+  save whose step is not newer than the latest; both are errors here (`CheckpointError`).
+- Saves are asynchronous: `save` returns once the arrays are copied to host memory (so donating
+  the state's buffers right after is safe; the host copy needs RAM the size of the state), and
+  the write finishes in a background thread. Call `wait_until_finished()` (or `close()`, or use
+  the saver as a context manager) before restoring from the same directory and before exiting.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any, TypeVar
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+
+T = TypeVar("T")
+PathLike = str | os.PathLike
+
+CHECKPOINT_SUBDIR = "checkpoints"
+RUN_MARKER = ".mjx_reach_run"
+# Entries that mark a directory as a run directory, which `overwrite=True` may clear.
+_RUN_ENTRIES = (RUN_MARKER, CHECKPOINT_SUBDIR, "metrics.csv")
+_MAX_LISTED = 8
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint cannot be saved, found or restored; the message says why and how to fix it."""
+
+
+class RunDirError(CheckpointError):
+    """A run directory cannot be used as asked (fresh run into old results, resume from nothing)."""
+
+
+def checkpoint_dir(logdir: PathLike) -> Path:
+    """The checkpoint directory of a run: `<logdir>/checkpoints`."""
+    return Path(logdir) / CHECKPOINT_SUBDIR
+
+
+def abstract_state(state: T) -> T:
+    """The abstract target to restore `state`'s structure into: `ShapeDtypeStruct` leaves.
+
+    Like `jax.tree.map(ocp.utils.to_shape_dtype_struct, state)` (which `restore` accepts too), but
+    typed PRNG keys keep their key dtype, so the restored keys' impl is checked against it.
+    """
+
+    def leaf(x: Any) -> Any:
+        if _is_key_dtype(getattr(x, "dtype", None)):
+            return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=getattr(x, "sharding", None))
+        return ocp.utils.to_shape_dtype_struct(x)
+
+    return jax.tree.map(leaf, state)
+
+
+class CheckpointSaver:
+    """Keeps the last `max_to_keep` checkpoints of a run in `directory`, saved asynchronously.
+
+    Use it as a context manager (or call `close()`), so that the last save is finished on exit::
+
+        with CheckpointSaver(checkpoint_dir(logdir), max_to_keep=3) as saver:
+            for ...:
+                saver.save(step, train_state, dataclasses.asdict(cfg))
+
+    Args:
+        directory: the checkpoint directory (`checkpoint_dir(logdir)`); created if missing.
+        max_to_keep: how many of the newest checkpoints to keep; older ones are deleted.
+        async_save: write in a background thread (default); False blocks in `save`.
+    """
+
+    def __init__(self, directory: PathLike, max_to_keep: int = 3, *, async_save: bool = True):
+        if max_to_keep < 1:
+            raise ValueError(f"max_to_keep must be >= 1, got {max_to_keep}")
+        self.directory = Path(directory).absolute()
+        options = ocp.CheckpointManagerOptions(
+            max_to_keep=max_to_keep,
+            create=True,
+            enable_async_checkpointing=async_save,
+        )
+        self._manager = ocp.CheckpointManager(self.directory, options=options)
+
+    def save(self, step: int, state: Any, config: Mapping[str, Any]) -> None:
+        """Start saving `state` and `config` as checkpoint `step` (returns before it is written).
+
+        Args:
+            step: the training step; must be newer than every checkpoint already in the directory.
+            state: the training-state pytree. Its buffers may be donated once this returns.
+            config: a JSON-serialisable dict (e.g. `dataclasses.asdict(cfg)`); tuples come back
+                as lists.
+
+        Raises:
+            CheckpointError: the config is not JSON, the step is not newer than the latest
+                checkpoint, or a previous asynchronous save failed.
+        """
+        step = _as_step(step)
+        config = _check_json(config)
+        latest = self._manager.latest_step()
+        if latest is not None and step <= latest:
+            raise CheckpointError(
+                f"Not saving step {step} in {self.directory}: it already holds a checkpoint at "
+                f"step {latest}, and Orbax would skip this save silently. Fix: save only steps "
+                "after the one you resumed from, or start a new run (prepare_run_dir with "
+                "overwrite=True)."
+            )
+        args = ocp.args.Composite(
+            state=ocp.args.StandardSave(state), config=ocp.args.JsonSave(config)
+        )
+        try:
+            saved = self._manager.save(step, args=args)
+        except Exception as e:
+            raise CheckpointError(
+                f"Saving step {step} in {self.directory} failed ({_describe(e)}). Fix: check the "
+                f"disk (space, permissions) and that the state holds only arrays."
+            ) from e
+        if not saved:
+            raise CheckpointError(f"Orbax declined to save step {step} in {self.directory}.")
+
+    def wait_until_finished(self) -> None:
+        """Block until the pending save is on disk; raises CheckpointError if it failed."""
+        try:
+            self._manager.wait_until_finished()
+        except Exception as e:
+            raise CheckpointError(
+                f"An asynchronous save in {self.directory} failed ({_describe(e)}). Fix: check the "
+                f"disk (space, permissions); the last complete checkpoint is still usable."
+            ) from e
+
+    def latest_step(self) -> int | None:
+        """The newest finished (or pending) checkpoint's step, None if there is none."""
+        return self._manager.latest_step()
+
+    def all_steps(self) -> list[int]:
+        """The steps of the checkpoints kept, ascending."""
+        return sorted(self._manager.all_steps())
+
+    def restore(self, abstract: T, step: int | None = None) -> tuple[T, dict[str, Any], int]:
+        """`restore(self.directory, abstract, step)` after waiting for the pending save."""
+        self.wait_until_finished()
+        return restore(self.directory, abstract, step)
+
+    def close(self) -> None:
+        """Wait for the pending save, then release Orbax's threads."""
+        try:
+            self.wait_until_finished()
+        finally:
+            self._manager.close()
+
+    def __enter__(self) -> CheckpointSaver:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+
+def latest_step(directory: PathLike) -> int | None:
+    """The newest complete checkpoint's step in `directory`; None if none or no such directory."""
+    path = Path(directory)
+    if not path.is_dir():
+        return None
+    manager = _reader(path)
+    try:
+        return manager.latest_step()
+    finally:
+        manager.close()
+
+
+def load_config(directory: PathLike, step: int | None = None) -> dict[str, Any]:
+    """Only the config dict saved with checkpoint `step` (default: the latest).
+
+    Raises:
+        CheckpointError: no such directory or checkpoint, or the config is missing or not JSON.
+    """
+    path, step = _find_step(directory, step)
+    manager = _reader(path)
+    try:
+        restored = manager.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))
+        config = restored.config
+    except Exception as e:
+        raise _corrupt(path, step, manager.all_steps(), "its config", e) from e
+    finally:
+        manager.close()
+    if not isinstance(config, dict):
+        raise _corrupt(path, step, [], "its config", TypeError(f"a {type(config).__name__}"))
+    return config
+
+
+def restore(
+    directory: PathLike, abstract: T, step: int | None = None
+) -> tuple[T, dict[str, Any], int]:
+    """Restore checkpoint `step` (default: the latest) into the structure of `abstract`.
+
+    Args:
+        directory: the checkpoint directory (`checkpoint_dir(logdir)`).
+        abstract: the target: the state pytree with `jax.ShapeDtypeStruct` leaves, from
+            `abstract_state(state)`, `jax.tree.map(ocp.utils.to_shape_dtype_struct, state)` or
+            `jax.eval_shape(init_fn, ...)`. Leaves without a sharding go to the default device.
+        step: which checkpoint; None for the latest.
+
+    Returns:
+        `(state, config, step)`: the state, bitwise equal to what was saved, in `abstract`'s
+        pytree types; the config dict; the step restored.
+
+    Raises:
+        CheckpointError: no such directory or checkpoint; the checkpoint's tree, shapes or dtypes
+            differ from `abstract` (the message lists them); the checkpoint is corrupt or partial.
+    """
+    path, step = _find_step(directory, step)
+    target = jax.tree.map(_with_sharding, abstract)
+    manager = _reader(path)
+    try:
+        _check_against_metadata(manager, path, step, target)
+        args = ocp.args.Composite(
+            state=ocp.args.StandardRestore(target), config=ocp.args.JsonRestore()
+        )
+        try:
+            restored = manager.restore(step, args=args)
+        except Exception as e:
+            raise _corrupt(path, step, manager.all_steps(), "it", e) from e
+    finally:
+        manager.close()
+    state = jax.tree.map(_rewrap_key, target, restored.state)
+    _check_restored(path, step, target, state)
+    config = restored.config
+    if not isinstance(config, dict):
+        raise _corrupt(path, step, [], "its config", TypeError(f"a {type(config).__name__}"))
+    return state, config, step
+
+
+def prepare_run_dir(logdir: PathLike, overwrite: bool = False, resume: bool = False) -> Path:
+    """Make `logdir` ready for a run, never overwriting a previous run's results silently.
+
+    - fresh run (`resume=False`): `logdir` must be missing or empty; with `overwrite=True` a
+      previous run's directory (one with a `.mjx_reach_run` marker, `checkpoints/` or
+      `metrics.csv`) is emptied first. A non-empty directory that does not look like a run
+      directory is never deleted.
+    - `resume=True`: `logdir` must hold a checkpoint in `checkpoints/`; nothing is deleted.
+
+    Returns:
+        `logdir` as an absolute path, existing and marked as a run directory.
+
+    Raises:
+        RunDirError: as above, or both `overwrite` and `resume` are set.
+    """
+    path = Path(logdir).absolute()
+    if overwrite and resume:
+        raise RunDirError(
+            "overwrite=True and resume=True contradict each other: choose one (resume continues "
+            f"the run in {path}, overwrite deletes it)."
+        )
+    if resume:
+        if latest_step(checkpoint_dir(path)) is None:
+            raise RunDirError(
+                f"Cannot resume: no checkpoint in {checkpoint_dir(path)}. Fix: check the logdir, "
+                "or start a fresh run without resume (with overwrite=True to clear old logs)."
+            )
+        return path
+    if path.exists() and not path.is_dir():
+        raise RunDirError(f"logdir {path} exists and is not a directory: choose another logdir.")
+    entries = (
+        sorted(p.name for p in path.iterdir() if p.name != RUN_MARKER) if path.is_dir() else []
+    )
+    if entries and not overwrite:
+        raise RunDirError(
+            f"logdir {path} already holds {_listing(entries)} from an earlier run. Fix: pass "
+            "resume=True to continue it, overwrite=True to delete it, or choose another logdir."
+        )
+    if entries:
+        _refuse_to_clear(path, entries)
+        for name in entries:
+            child = path / name
+            if child.is_dir() and not child.is_symlink():
+                shutil.rmtree(child)
+            else:
+                child.unlink()
+    path.mkdir(parents=True, exist_ok=True)
+    (path / RUN_MARKER).touch()
+    return path
+
+
+# --- helpers -------------------------------------------------------------------------------------
+
+
+class _ReadOnlyNoticeFilter(logging.Filter):
+    """Drops Orbax's warning that a manager is read-only: every read here opens one on purpose."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not str(record.msg).startswith("Given directory is read only")
+
+
+_READ_ONLY_FILTER = _ReadOnlyNoticeFilter()
+
+
+def _reader(path: Path) -> ocp.CheckpointManager:
+    absl_logger = logging.getLogger("absl")
+    if _READ_ONLY_FILTER not in absl_logger.filters:
+        absl_logger.addFilter(_READ_ONLY_FILTER)
+    # save_interval_steps=0: what read_only sets anyway, but Orbax warns when it has to.
+    options = ocp.CheckpointManagerOptions(create=False, read_only=True, save_interval_steps=0)
+    # Handlers named up front, so that `item_metadata` can read the state's tree before restoring.
+    handlers = {"state": ocp.StandardCheckpointHandler(), "config": ocp.JsonCheckpointHandler()}
+    return ocp.CheckpointManager(path.absolute(), options=options, item_handlers=handlers)
+
+
+def _find_step(directory: PathLike, step: int | None) -> tuple[Path, int]:
+    """The existing checkpoint directory and step to read, or a CheckpointError saying why not."""
+    path = Path(directory).absolute()
+    if not path.is_dir():
+        raise CheckpointError(
+            f"Checkpoint directory {path} does not exist. Fix: pass the run's checkpoint "
+            f"directory, <logdir>/{CHECKPOINT_SUBDIR} (checkpoint_dir(logdir)), of a run that "
+            "has saved at least once."
+        )
+    manager = _reader(path)
+    try:
+        steps = sorted(manager.all_steps())
+    finally:
+        manager.close()
+    if not steps:
+        hint = ""
+        if (path / CHECKPOINT_SUBDIR).is_dir():
+            hint = f" Did you mean its {CHECKPOINT_SUBDIR}/ folder, {path / CHECKPOINT_SUBDIR}?"
+        partial = [p.name for p in path.iterdir() if "tmp" in p.name]
+        if partial:
+            hint += f" Only unfinished saves were found: {_listing(partial)}."
+        raise CheckpointError(
+            f"Checkpoint directory {path} holds no checkpoint (no finished <step>/ folder).{hint} "
+            "Fix: train until the first save, or point at another run."
+        )
+    if step is None:
+        return path, steps[-1]
+    step = _as_step(step)
+    if step not in steps:
+        raise CheckpointError(
+            f"No checkpoint for step {step} in {path}; it holds steps {steps}. Fix: pass one of "
+            "them, or step=None for the latest."
+        )
+    return path, step
+
+
+def _corrupt(path: Path, step: int, steps: list[int], what: str, e: Exception) -> CheckpointError:
+    older = [s for s in steps if s < step]
+    fallback = f" or restore step={older[-1]}" if older else ""
+    return CheckpointError(
+        f"Checkpoint {path / str(step)} is corrupt or incomplete: reading {what} failed "
+        f"({_describe(e)}). Fix: delete {path / str(step)}{fallback} to go back to the previous "
+        "checkpoint, or retrain."
+    )
+
+
+def _check_against_metadata(manager: ocp.CheckpointManager, path: Path, step: int, target: Any):
+    """Compare the stored tree with the target before reading data (Orbax would cast dtypes)."""
+    try:
+        stored = manager.item_metadata(step)["state"].tree
+        stored_leaves = _flat(stored)
+    except Exception:
+        return  # unreadable metadata: let the restore itself report the corruption
+    target_leaves = {k: _storage_spec(v) for k, v in _flat(target).items()}
+    stored_leaves = {k: _spec(v) for k, v in stored_leaves.items()}
+    _raise_if_differ(path, step, stored_leaves, target_leaves)
+
+
+def _check_restored(path: Path, step: int, target: Any, state: Any) -> None:
+    target_leaves = {k: _storage_spec(v) for k, v in _flat(target).items()}
+    state_leaves = {k: _storage_spec(v) for k, v in _flat(state).items()}
+    _raise_if_differ(path, step, state_leaves, target_leaves)
+
+
+def _raise_if_differ(path: Path, step: int, stored: dict, target: dict) -> None:
+    missing = sorted(k for k in target if k not in stored)
+    extra = sorted(k for k in stored if k not in target)
+    differ = sorted(
+        f"{k}: checkpoint {_fmt(stored[k])} vs target {_fmt(target[k])}"
+        for k in target
+        if k in stored and None not in (stored[k], target[k]) and stored[k] != target[k]
+    )
+    if not (missing or extra or differ):
+        return
+    parts = []
+    if missing:
+        parts.append(f"in the target but not the checkpoint: {_listing(missing)}")
+    if extra:
+        parts.append(f"in the checkpoint but not the target: {_listing(extra)}")
+    if differ:
+        parts.append(f"shape/dtype differ: {_listing(differ)}")
+    raise CheckpointError(
+        f"Checkpoint {path / str(step)} does not match the abstract target; "
+        + "; ".join(parts)
+        + ". Fix: build the abstract state from the config saved with it "
+        "(load_config(directory, step)) with the same code version, or start a new run."
+    )
+
+
+def _flat(tree: Any) -> dict[str, Any]:
+    leaves, _ = jax.tree_util.tree_flatten_with_path(tree)
+    return {".".join(_key_name(k) for k in keys): leaf for keys, leaf in leaves}
+
+
+def _key_name(key: Any) -> str:
+    for attr in ("key", "name", "idx"):
+        if hasattr(key, attr):
+            return str(getattr(key, attr))
+    return str(key)
+
+
+def _spec(leaf: Any) -> tuple[tuple[int, ...], str] | None:
+    """(shape, dtype) of a stored leaf's metadata, None when it has none."""
+    shape, dtype = getattr(leaf, "shape", None), getattr(leaf, "dtype", None)
+    if shape is None or dtype is None:
+        return None
+    return tuple(int(d) for d in shape), str(np.dtype(dtype))
+
+
+def _storage_spec(leaf: Any) -> tuple[tuple[int, ...], str] | None:
+    """(shape, dtype) a leaf is stored as: typed keys as their uint32 key data."""
+    dtype = getattr(leaf, "dtype", None)
+    if _is_key_dtype(dtype):
+        data = jax.eval_shape(jax.random.key_data, jax.ShapeDtypeStruct(leaf.shape, dtype))
+        return tuple(data.shape), str(data.dtype)
+    if dtype is None or getattr(leaf, "shape", None) is None:
+        return None
+    return tuple(int(d) for d in leaf.shape), str(np.dtype(dtype))
+
+
+def _fmt(spec: tuple[tuple[int, ...], str] | None) -> str:
+    return "?" if spec is None else f"{spec[1]}{list(spec[0])}"
+
+
+def _with_sharding(leaf: Any) -> Any:
+    """Give sharding-less abstract leaves the default device (Orbax would use the saved one)."""
+    if isinstance(leaf, jax.ShapeDtypeStruct) and leaf.sharding is None:
+        device = jax.local_devices()[0]
+        sharding = jax.sharding.SingleDeviceSharding(device)
+        return jax.ShapeDtypeStruct(leaf.shape, leaf.dtype, sharding=sharding)
+    return leaf
+
+
+def _rewrap_key(target: Any, value: Any) -> Any:
+    """Restored raw key data where the target asks for a typed key: wrap it with its impl."""
+    dtype = getattr(target, "dtype", None)
+    if _is_key_dtype(dtype) and not _is_key_dtype(getattr(value, "dtype", None)):
+        return jax.random.wrap_key_data(value, dtype=dtype)
+    return value
+
+
+def _is_key_dtype(dtype: Any) -> bool:
+    return dtype is not None and jax.dtypes.issubdtype(dtype, jax.dtypes.prng_key)
+
+
+def _as_step(step: Any) -> int:
+    value = int(step)
+    if value != step or value < 0:
+        raise CheckpointError(f"A checkpoint step must be a non-negative integer, got {step!r}.")
+    return value
+
+
+def _check_json(config: Mapping[str, Any]) -> dict[str, Any]:
+    if not isinstance(config, Mapping):
+        raise CheckpointError(
+            f"The config must be a dict, got {type(config).__name__}. Fix: pass "
+            "dataclasses.asdict(cfg)."
+        )
+    try:
+        json.dumps(config)
+    except (TypeError, ValueError) as e:
+        raise CheckpointError(
+            f"The config is not JSON-serialisable ({e}). Fix: pass plain numbers, strings, bools, "
+            "None, lists and dicts (dataclasses.asdict(cfg); convert arrays with .tolist())."
+        ) from e
+    return dict(config)
+
+
+def _refuse_to_clear(path: Path, entries: list[str]) -> None:
+    """Refuse to delete a directory that is not (only) a previous run's output."""
+    home, cwd = Path.home().absolute(), Path.cwd().absolute()
+    if path in (Path(path.anchor), home) or path == cwd or path in cwd.parents:
+        raise RunDirError(
+            f"Refusing to clear {path} (the filesystem root, your home or the working directory "
+            "or one of its parents) even with overwrite=True. Fix: use a dedicated logdir."
+        )
+    if not any((path / name).exists() for name in _RUN_ENTRIES):
+        raise RunDirError(
+            f"Refusing to clear {path} with overwrite=True: it holds {_listing(entries)} but no "
+            f"{RUN_MARKER} marker, {CHECKPOINT_SUBDIR}/ or metrics.csv, so it does not look like "
+            "a run directory. Fix: choose another logdir, or empty it yourself."
+        )
+
+
+def _listing(items: list[str]) -> str:
+    shown = ", ".join(items[:_MAX_LISTED])
+    more = f" and {len(items) - _MAX_LISTED} more" if len(items) > _MAX_LISTED else ""
+    return f"[{shown}{more}]"
+
+
+def _describe(e: BaseException) -> str:
+    text = " ".join(str(e).split())
+    if len(text) > 300:
+        text = text[:300] + "..."
+    return f"{type(e).__name__}: {text}"
