@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import shutil
 from collections.abc import Mapping
@@ -42,6 +43,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
@@ -133,7 +135,7 @@ class CheckpointSaver:
                 "overwrite=True)."
             )
         args = ocp.args.Composite(
-            state=ocp.args.StandardSave(state), config=ocp.args.JsonSave(config)
+            state=ocp.args.StandardSave(_drop_empty(state)), config=ocp.args.JsonSave(config)
         )
         try:
             saved = self._manager.save(step, args=args)
@@ -235,7 +237,8 @@ def restore(
             differ from `abstract` (the message lists them); the checkpoint is corrupt or partial.
     """
     path, step = _find_step(directory, step)
-    target = jax.tree.map(_with_sharding, abstract)
+    full_target = jax.tree.map(_with_sharding, abstract)
+    target = _drop_empty(full_target)
     manager = _reader(path)
     try:
         _check_against_metadata(manager, path, step, target)
@@ -248,8 +251,8 @@ def restore(
             raise _corrupt(path, step, manager.all_steps(), "it", e) from e
     finally:
         manager.close()
-    state = jax.tree.map(_rewrap_key, target, restored.state)
-    _check_restored(path, step, target, state)
+    state = _fill_empty(full_target, jax.tree.map(_rewrap_key, target, restored.state))
+    _check_restored(path, step, full_target, state)
     config = restored.config
     if not isinstance(config, dict):
         raise _corrupt(path, step, [], "its config", TypeError(f"a {type(config).__name__}"))
@@ -453,6 +456,24 @@ def _storage_spec(leaf: Any) -> tuple[tuple[int, ...], str] | None:
 
 def _fmt(spec: tuple[tuple[int, ...], str] | None) -> str:
     return "?" if spec is None else f"{spec[1]}{list(spec[0])}"
+
+
+def _is_empty(leaf: Any) -> bool:
+    return hasattr(leaf, "shape") and math.prod(leaf.shape) == 0
+
+
+def _drop_empty(tree: T) -> T:
+    """Zero-size leaves (e.g. an MJX `Data`'s `act` for a model without activations) as None:
+    Orbax refuses to save them, and they carry nothing but their shape, which the target has."""
+    return jax.tree.map(lambda x: None if _is_empty(x) else x, tree)
+
+
+def _fill_empty(target: T, restored: Any) -> T:
+    """`restored` (from a `_drop_empty` target) with the zero-size leaves of `target` put back."""
+    leaves, treedef = jax.tree.flatten(target)
+    kept = iter(jax.tree.leaves(restored))
+    filled = [jnp.zeros(x.shape, x.dtype) if _is_empty(x) else next(kept) for x in leaves]
+    return jax.tree.unflatten(treedef, filled)
 
 
 def _with_sharding(leaf: Any) -> Any:

@@ -309,3 +309,13 @@ def test_prepare_run_dir_never_clears_a_foreign_dir(tmp_path):
 def test_config_file_is_plain_json(saved):
     directory, _ = saved
     assert json.loads((directory / "20" / "config" / "metadata").read_text()) == CONFIG
+
+
+def test_zero_size_leaves_round_trip(tmp_path):
+    # MJX Data holds zero-size arrays (e.g. `act` without activations); Orbax refuses to save them.
+    state = {"a": jnp.arange(3.0), "empty": jnp.zeros((0,)), "nested": {"z": jnp.zeros((4, 0))}}
+    with CheckpointSaver(tmp_path) as saver:
+        saver.save(1, state, {})
+    restored, _, _ = restore(tmp_path, abstract_state(state))
+    assert restored["empty"].shape == (0,) and restored["nested"]["z"].shape == (4, 0)
+    np.testing.assert_array_equal(restored["a"], state["a"])

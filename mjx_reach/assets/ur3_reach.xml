@@ -42,7 +42,7 @@
     <geom name="floor" type="plane" size="2 2 0.05" material="floor"/>
     <geom name="pedestal" type="box" size="0.075 0.075 0.02" pos="0 0 0.02" rgba="0.2 0.2 0.22 1"/>
 
-    <camera name="front" pos="0.85 0 0.5" xyaxes="0 1 0 -0.4947 0 0.8691" fovy="62"/>
+    <camera name="front" pos="0.95 0 0.5" xyaxes="0 1 0 -0.3511 0 0.9363" fovy="58"/>
 
     <!-- Turned by pi about z (as UR's base vs base_link) so the zero pose reaches along +x. -->
     <body name="base" pos="0 0 0.04" quat="0 0 0 1">

@@ -1,0 +1,67 @@
+"""Greedy-policy evaluation: success rate and final distance over fresh episodes (pure, jitted)."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+
+from mjx_reach import sac
+from mjx_reach.env import ReachEnv, VecReachEnv
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalResult:
+    success_rate: float
+    mean_final_distance: float
+    episodes: int
+
+
+def make_evaluate(
+    env: ReachEnv, obs_keys: tuple[str, ...], num_envs: int
+) -> Callable[[sac.SACState, jax.Array], dict[str, jax.Array]]:
+    """`evaluate(agent, key)`: one episode in each of `num_envs` envs with tanh(mean) actions.
+
+    Returns per env: `reached` (within eps at some step), `final_distance` (m, at the episode's
+    last state) and, when the env renders, `pixels` (T, num_envs, 2, H, W, 3) of the episode.
+    """
+    vec = VecReachEnv(env, num_envs)
+    length = env.config.episode_length
+
+    def evaluate(agent: sac.SACState, key: jax.Array) -> dict[str, jax.Array]:
+        def step(carry, _):
+            state, ended, reached, distance = carry
+            obs = {k: state.obs[k] for k in obs_keys}
+            action = sac.select_action(agent, obs, key, deterministic=True)
+            nxt = vec.step(state, action)
+            # Only the first episode of each env counts; later ones (after a reset) are ignored.
+            live = ~ended
+            reached = jnp.where(live, jnp.maximum(reached, nxt.metrics["reached"]), reached)
+            distance = jnp.where(live, nxt.metrics["distance"], distance)
+            ended = ended | (nxt.done > 0)
+            frames = state.obs.get("pixels")
+            return (nxt, ended, reached, distance), frames
+
+        state = vec.reset(key)
+        zeros = jnp.zeros((num_envs,), jnp.float32)
+        init = (state, jnp.zeros((num_envs,), bool), zeros, state.metrics["distance"])
+        (_, _, reached, distance), frames = jax.lax.scan(step, init, None, length=length)
+        out = {"reached": reached, "final_distance": distance}
+        if frames is not None:
+            out["pixels"] = frames
+        return out
+
+    return evaluate
+
+
+def summarise(outputs: list[dict[str, jax.Array]], episodes: int) -> EvalResult:
+    """Success rate and mean final distance over the first `episodes` envs of the outputs."""
+    reached = jnp.concatenate([o["reached"] for o in outputs])[:episodes]
+    distance = jnp.concatenate([o["final_distance"] for o in outputs])[:episodes]
+    return EvalResult(
+        success_rate=float(jnp.mean(reached)),
+        mean_final_distance=float(jnp.mean(distance)),
+        episodes=int(reached.shape[0]),
+    )

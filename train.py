@@ -1,0 +1,311 @@
+"""Train a UR3 to reach a ball with SAC, or evaluate a saved run.
+
+    python train.py                                   # state pipeline, small CPU default
+    python train.py --num-envs 64 --episodes 3000     # the GPU run of docs/RESULTS.md
+    python train.py --reward sparse --demos 64
+    python train.py --resume --logdir runs/state-...  # continue a run exactly where it stopped
+    python train.py eval --checkpoint runs/state-... --episodes 1000 --video reach.mp4
+
+The host loop below only calls the jitted epoch (collect + update, one `lax.scan`), logs, saves
+Orbax checkpoints and draws the progress bar; everything else is pure JAX in `mjx_reach/`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any, Literal
+
+import jax
+import numpy as np
+import tyro
+from tqdm import tqdm
+
+from mjx_reach import checkpoint, evaluation, logs, sac, training
+from mjx_reach.env import EnvConfig, ReachEnv
+
+CONFIG_VERSION = 1
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainArgs:
+    """Train SAC on the reach task (defaults: a run that shows learning on a 2-core CPU)."""
+
+    pipeline: Literal["state"] = "state"
+    """Observation route: `state` = joint angles + privileged ball position."""
+    reward: Literal["continuous", "sparse"] = "continuous"
+    """continuous: exp(-d) + 100 within the ball radius; sparse: 1 within it, else 0."""
+    num_envs: int = 16
+    """Envs stepped together (64 and up on a GPU)."""
+    episodes: int | None = None
+    """Finished episodes (all envs together) to train for; default 2000 (on --resume: the saved
+    run's target)."""
+    demos: int = 0
+    """Expert episodes recorded into the replay buffer before training (the paper's imitation)."""
+    demo_mode: Literal["prefill", "separate"] = "prefill"
+    """prefill: demos in the replay buffer (paper); separate: own buffer, a fixed share of every
+    batch (RLPD)."""
+    demo_fraction: float = 0.25
+    """Share of every batch from the demo buffer with --demo-mode separate."""
+    seed: int = 0
+    """PRNG seed: the same seed on the same device gives the same run."""
+    preset: Literal["default", "paper"] = "default"
+    """SAC hyperparameters: default (tuned for many envs) or paper (the paper's table)."""
+    batch_size: int | None = None
+    """Override the preset's batch size."""
+    updates_per_step: int | None = None
+    """Override the preset's gradient updates per env step."""
+    steps_per_epoch: int = 100
+    """Env steps per jitted epoch (between logs and checkpoints)."""
+    logdir: Path | None = None
+    """Run directory (logs, checkpoints, plot); default runs/<pipeline>-<reward>-<time>."""
+    checkpoint_every: int = 10
+    """Save a checkpoint every this many epochs (and always at the end); 0: only at the end."""
+    keep_checkpoints: int = 2
+    """Checkpoints kept on disk."""
+    resume: bool = False
+    """Continue the run in --logdir from its latest checkpoint (its saved config is used)."""
+    overwrite: bool = False
+    """Clear an existing run in --logdir and start over."""
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalArgs:
+    """Evaluate the greedy policy of a saved run."""
+
+    checkpoint: Path
+    """Run directory (or its checkpoints/ folder)."""
+    episodes: int = 1000
+    """Evaluation episodes, one per env."""
+    step: int | None = None
+    """Checkpoint step to load; default the latest."""
+    video: Path | None = None
+    """Write the front and wrist cameras of one episode to this .mp4 (or .gif)."""
+    overwrite: bool = False
+    """Replace an existing --video file."""
+    seed: int = 1_000_003
+    """PRNG seed of the evaluation episodes (different from training's by default)."""
+
+
+def build_configs(args: TrainArgs) -> tuple[training.TrainConfig, EnvConfig, sac.SACConfig]:
+    """The run's frozen configs from the CLI flags (ValueError names any bad value)."""
+    sac_config = sac.SACConfig.paper() if args.preset == "paper" else cpu_or_gpu_default()
+    overrides = {
+        k: v
+        for k, v in (("batch_size", args.batch_size), ("updates_per_step", args.updates_per_step))
+        if v is not None
+    }
+    for name, value in overrides.items():
+        if value < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
+    sac_config = dataclasses.replace(sac_config, **overrides)
+    if args.checkpoint_every < 0:
+        raise ValueError(f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
+    if args.keep_checkpoints < 1:
+        raise ValueError(f"--keep-checkpoints must be >= 1, got {args.keep_checkpoints}")
+    train_config = training.TrainConfig(
+        pipeline=args.pipeline,
+        num_envs=args.num_envs,
+        episodes=2000 if args.episodes is None else args.episodes,
+        steps_per_epoch=args.steps_per_epoch,
+        demos=args.demos,
+        demo_mode=args.demo_mode,
+        demo_fraction=args.demo_fraction,
+        seed=args.seed,
+    )
+    return train_config, EnvConfig(reward=args.reward), sac_config
+
+
+def cpu_or_gpu_default() -> sac.SACConfig:
+    """The default preset, made smaller on a CPU so `python train.py` learns in minutes there."""
+    if jax.default_backend() == "cpu":
+        return sac.SACConfig(batch_size=256, updates_per_step=4, min_replay_size=5_000)
+    return sac.SACConfig()
+
+
+def configs_to_json(trainer: training.Trainer) -> dict[str, Any]:
+    return {
+        "version": CONFIG_VERSION,
+        "train": dataclasses.asdict(trainer.config),
+        "env": dataclasses.asdict(trainer.env_config),
+        "sac": dataclasses.asdict(trainer.sac_config),
+    }
+
+
+def trainer_from_json(config: dict[str, Any]) -> training.Trainer:
+    """Rebuild the frozen configs of a saved run (JSON lists back to tuples)."""
+    if config.get("version") != CONFIG_VERSION:
+        raise checkpoint.CheckpointError(
+            f"checkpoint config version {config.get('version')!r} is not {CONFIG_VERSION}: it was "
+            "written by another version of mjx_reach; evaluate it with that version"
+        )
+
+    def build(cls: type, values: dict[str, Any]) -> Any:
+        fields = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(values) - fields
+        if unknown:
+            raise checkpoint.CheckpointError(f"unknown {cls.__name__} fields {sorted(unknown)}")
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
+
+    return training.Trainer(
+        config=build(training.TrainConfig, config["train"]),
+        env_config=build(EnvConfig, config["env"]),
+        sac_config=build(sac.SACConfig, config["sac"]),
+    )
+
+
+def default_logdir(args: TrainArgs) -> Path:
+    return Path("runs") / f"{args.pipeline}-{args.reward}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def check_finite(metrics: dict[str, float], epoch: int, saver: checkpoint.CheckpointSaver) -> None:
+    bad = sorted(k for k, v in metrics.items() if not math.isfinite(v))
+    if bad:
+        last = saver.latest_step()
+        where = f"the last good checkpoint is epoch {last}" if last else "no checkpoint was saved"
+        raise FloatingPointError(
+            f"training diverged in epoch {epoch}: {', '.join(bad)} not finite; {where}. "
+            "Try --preset paper, a smaller --batch-size or another --seed."
+        )
+
+
+def train(args: TrainArgs) -> None:
+    if args.resume and args.logdir is None:
+        raise ValueError("--resume needs --logdir: the run directory to continue")
+    logdir = args.logdir or default_logdir(args)
+    checkpoint.prepare_run_dir(logdir, overwrite=args.overwrite, resume=args.resume)
+    ckpt_dir = checkpoint.checkpoint_dir(logdir)
+
+    if args.resume:
+        trainer = trainer_from_json(checkpoint.load_config(ckpt_dir))
+        if args.episodes is not None:
+            trainer = dataclasses.replace(
+                trainer, config=dataclasses.replace(trainer.config, episodes=args.episodes)
+            )
+    else:
+        trainer = training.Trainer(*build_configs(args))
+    cfg = trainer.config
+    key = jax.random.key(cfg.seed)
+    epoch_fn = jax.jit(trainer.make_epoch(), donate_argnums=0)
+
+    device = jax.devices()[0]
+    print(
+        f"mjx_reach: {cfg.pipeline} pipeline, {cfg.num_envs} envs, {cfg.episodes} episodes, "
+        f"on {device.platform} ({device.device_kind}); run directory {logdir}"
+    )
+    start = time.perf_counter()
+    if args.resume:
+        abstract = checkpoint.abstract_state(jax.eval_shape(trainer.init, key))
+        state, _, epoch = checkpoint.restore(ckpt_dir, abstract)
+        print(f"resumed from epoch {epoch}: {int(state.stats.finished)} episodes done")
+    else:
+        if cfg.demos:
+            print(f"recording {cfg.demo_envs} expert demos ...")
+        state = jax.jit(trainer.init)(key)
+        epoch = 0
+    config_json = configs_to_json(trainer)
+    (logdir / "config.json").write_text(json.dumps(config_json, indent=2))
+
+    finished = int(state.stats.finished)
+    with (
+        checkpoint.CheckpointSaver(ckpt_dir, max_to_keep=args.keep_checkpoints) as saver,
+        logs.MetricsLogger(
+            logdir, resume_step=int(state.env_steps) * cfg.num_envs if args.resume else None
+        ) as logger,
+        tqdm(
+            total=cfg.episodes, initial=min(finished, cfg.episodes), unit="ep", dynamic_ncols=True
+        ) as bar,
+    ):
+        while finished < cfg.episodes:
+            tick = time.perf_counter()
+            state, metrics = epoch_fn(state)
+            metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
+            seconds = time.perf_counter() - tick
+            epoch += 1
+            check_finite(metrics, epoch, saver)
+            steps = cfg.steps_per_epoch * cfg.num_envs
+            metrics["perf/env_steps_per_s"] = steps / seconds
+            metrics["perf/updates_per_s"] = (
+                cfg.steps_per_epoch
+                * trainer.sac_config.updates_per_step
+                * metrics["train/updating"]
+                / seconds
+            )
+            metrics["perf/wall_clock_s"] = time.perf_counter() - start
+            logger.log(int(metrics["env_steps"]), metrics)
+            done_now = int(metrics["episodes"])
+            bar.update(min(done_now, cfg.episodes) - min(finished, cfg.episodes))
+            finished = done_now
+            bar.set_postfix(
+                success=f"{metrics['episode/success_rate']:.1%}",
+                dist=f"{metrics['episode/final_distance']:.3f}",
+                sps=f"{metrics['perf/env_steps_per_s']:,.0f}",
+            )
+            last = finished >= cfg.episodes
+            if last or (args.checkpoint_every and epoch % args.checkpoint_every == 0):
+                saver.save(epoch, state, config_json)
+
+    plot = logs.plot_success(
+        logdir / "metrics.csv",
+        logdir / "success.png",
+        title=f"{cfg.pipeline} pipeline, {trainer.env_config.reward} reward",
+    )
+    wall = time.perf_counter() - start
+    print(
+        f"done: {finished} episodes in {wall:.0f} s; success rate over the last "
+        f"{min(finished, cfg.success_window)} episodes {metrics['episode/success_rate']:.1%}, "
+        f"final distance {metrics['episode/final_distance']:.3f} m"
+    )
+    print(f"checkpoints in {ckpt_dir}, metrics in {logdir / 'metrics.csv'}, plot {plot}")
+
+
+def evaluate(args: EvalArgs) -> None:
+    if args.episodes < 1:
+        raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
+    if args.video is not None and args.video.exists() and not args.overwrite:
+        raise FileExistsError(f"--video {args.video} exists; pass --overwrite to replace it")
+    ckpt_dir = args.checkpoint
+    if (ckpt_dir / checkpoint.CHECKPOINT_SUBDIR).is_dir():
+        ckpt_dir = ckpt_dir / checkpoint.CHECKPOINT_SUBDIR
+    trainer = trainer_from_json(checkpoint.load_config(ckpt_dir, args.step))
+    abstract = checkpoint.abstract_state(jax.eval_shape(trainer.init, jax.random.key(0)))
+    state, _, step = checkpoint.restore(ckpt_dir, abstract, args.step)
+    agent, keys = state.agent, trainer.pipeline.obs_keys
+
+    env = trainer.make_env()
+    num_envs = min(args.episodes, 1000)
+    run = jax.jit(evaluation.make_evaluate(env, keys, num_envs))
+    outputs, key = [], jax.random.key(args.seed)
+    for _ in range(math.ceil(args.episodes / num_envs)):
+        key, sub = jax.random.split(key)
+        outputs.append(jax.device_get(run(agent, sub)))
+    result = evaluation.summarise(outputs, args.episodes)
+    print(
+        f"checkpoint {ckpt_dir} (epoch {step}): success rate {result.success_rate:.1%} over "
+        f"{result.episodes} episodes, mean final distance {result.mean_final_distance:.3f} m"
+    )
+    if args.video is not None:
+        video_env = ReachEnv(dataclasses.replace(env.config, render=True))
+        frames = jax.jit(evaluation.make_evaluate(video_env, keys, 1))(agent, key)["pixels"]
+        path = logs.write_video(np.asarray(frames[:, 0]), args.video)
+        print(f"wrote {path}: front | wrist cameras of one episode")
+
+
+def main(argv: list[str]) -> int:
+    try:
+        if argv[:1] == ["eval"]:
+            evaluate(tyro.cli(EvalArgs, args=argv[1:], prog="train.py eval"))
+        else:
+            train(tyro.cli(TrainArgs, args=argv, prog="train.py"))
+    except (ValueError, FileExistsError, FloatingPointError, checkpoint.CheckpointError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
