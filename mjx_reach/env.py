@@ -173,7 +173,8 @@ class ReachEnv:
         )
         data = mjx.make_data(self.mjx_model).replace(qpos=qpos)
         data = data.replace(mocap_pos=data.mocap_pos.at[self._target_mocap].set(target))
-        data = mjx.forward(self.mjx_model, data)
+        # Positions only: `mjx.step` runs the full forward pass itself before integrating.
+        data = mjx.camlight(self.mjx_model, mjx.kinematics(self.mjx_model, data))
         distance = self._distance(data, target)
         zero = jnp.zeros((), jnp.float32)
         metrics = {
@@ -194,7 +195,26 @@ class ReachEnv:
         return State(data=data, obs=obs, reward=zero, done=zero, metrics=metrics, info=info)
 
     def step_physics(self, state: State, action: jax.Array) -> State:
-        """`step` without rendering: `obs["pixels"]` keeps the previous frame."""
+        """`step` without rendering: `obs["pixels"]` keeps the previous frame.
+
+        A physics blow-up (non-finite qpos/qvel) must not poison the batch: that env starts over
+        (`info["reset_step"]` 1) and `metrics["nan_resets"]` counts it.
+        """
+        stepped, blew_up = self.advance(state, action)
+        return _select(blew_up, self.restart(state, stepped, blew_up), stepped)
+
+    def restart(self, state: State, stepped: State, blew_up: jax.Array) -> State:
+        """A fresh episode from `state`'s reset key, carrying the NaN count (and old frame)."""
+        fresh = self.reset_physics(state.info["rng"])
+        nan_resets = stepped.metrics["nan_resets"] + blew_up.astype(jnp.float32)
+        return fresh.replace(
+            metrics={**fresh.metrics, "nan_resets": nan_resets},
+            obs={**fresh.obs, **_pixels_of(state.obs)},
+        )
+
+    def advance(self, state: State, action: jax.Array) -> tuple[State, jax.Array]:
+        """One control step of physics, rewards and bookkeeping, and whether the physics blew up
+        (then the returned state is garbage and must be replaced by `restart`)."""
         cfg = self.config
         finite = jnp.isfinite(action)
         action = jnp.clip(jnp.where(finite, action, 0.0), -1.0, 1.0)
@@ -239,15 +259,8 @@ class ReachEnv:
         }
         obs = {**self._observe(data, target), **_pixels_of(state.obs)}
         stepped = State(data=data, obs=obs, reward=reward, done=done, metrics=metrics, info=info)
-
-        # A physics blow-up must not poison the batch: start this env over and count it.
         blew_up = ~(jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel)))
-        fresh = self.reset_physics(state.info["rng"])
-        fresh = fresh.replace(
-            metrics={**fresh.metrics, "nan_resets": state.metrics["nan_resets"] + 1.0},
-            obs={**fresh.obs, **_pixels_of(state.obs)},
-        )
-        return _select(blew_up, fresh, stepped)
+        return stepped, blew_up
 
     def render_state(self, state: State) -> State:
         """Fill `obs["pixels"]` (2, H, W, 3) uint8 with the JAX ray caster, if rendering is on."""
@@ -324,12 +337,10 @@ class VecReachEnv:
 
     def step(self, state: State, action: jax.Array) -> State:
         """Step all envs with `action` (num_envs, 6); envs that ended last step start over."""
-        stepped = jax.vmap(self.env.step_physics)(state, action)
-        fresh = jax.vmap(self.env.reset_physics)(state.info["rng"])
-        fresh = fresh.replace(
-            metrics={**fresh.metrics, "nan_resets": stepped.metrics["nan_resets"]}
-        )
-        return self._with_pixels(_select(state.done > 0, fresh, stepped))
+        # One reset per env and step serves both ended episodes and physics blow-ups.
+        stepped, blew_up = jax.vmap(self.env.advance)(state, action)
+        fresh = jax.vmap(self.env.restart)(state, stepped, blew_up)
+        return self._with_pixels(_select((state.done > 0) | blew_up, fresh, stepped))
 
     def _with_pixels(self, state: State) -> State:
         if self._render is None:
