@@ -1,9 +1,10 @@
 """Rendered env steps/s: MJX physics + both 64x64 cameras, per renderer backend and env count.
 
 Prints, in one run, for each env count: MJX physics alone, MJX physics + the pure-JAX ray caster,
-MJX physics + MJX's Warp renderer (where warp-lang is installed), and the baseline a user would
-otherwise pick: the same scene stepped by MuJoCo on the CPU and drawn by `mujoco.Renderer`
-(one thread, EGL or OSMesa), with each figure's ratio to that baseline.
+MJX physics + the same caster as a fused Pallas kernel (`render_backend="pallas"`), MJX physics +
+MJX's Warp renderer (where warp-lang is installed), and the baseline a user would otherwise pick:
+the same scene stepped by MuJoCo on the CPU and drawn by `mujoco.Renderer` (one thread, EGL or
+OSMesa), with each figure's ratio to that baseline.
 
     python bench/env_throughput.py --num-envs 16 64            # CPU
     python bench/env_throughput.py --num-envs 256 1024 4096 8192  # GPU
@@ -100,6 +101,12 @@ def main() -> None:
     )
     backends = {"physics only": EnvConfig(image_size=args.image_size)}
     backends["jax caster"] = EnvConfig(image_size=args.image_size, render=True)
+    try:  # the fused Pallas kernel: Triton on a GPU, Pallas's (slow) interpreter elsewhere
+        backends["pallas caster"] = EnvConfig(
+            image_size=args.image_size, render=True, render_backend="pallas"
+        )
+    except ValueError as e:
+        print(f"pallas caster: skipped ({e})")
     if importlib.util.find_spec("warp") is not None:
         backends["warp renderer"] = EnvConfig(
             image_size=args.image_size, render=True, render_backend="warp"

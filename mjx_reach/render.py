@@ -34,6 +34,8 @@ through a `lax.map`, so the geom loop is one fused XLA loop per camera with one 
 There are no per-geom early outs: in a dense, vectorised program they become selects and save
 no work, so the per-test arithmetic is kept minimal instead.
 
+`make_batch_renderer(..., backend="pallas")` runs the same per-pixel code as one fused Pallas
+kernel per batch (`mjx_reach.render_pallas`), with geoms culled per tile of pixels.
 `make_batch_renderer(..., backend="warp")` instead calls MJX's Warp batch renderer
 (`mjx.render_with_segmentation`) and converts its output to the same `Frames` layout.
 """
@@ -277,9 +279,13 @@ def render(scene: Scene, data: mjx.Data) -> Frames:
     # loop into one kernel per camera instead of re-evaluating it inside each output's fusion
     # (depth, seg and 3 rgb channels: 5x the work on CPU).
     best = jax.lax.map(lambda a: _nearest_key(scene, slots, *a), (k, scene.ray_x, scene.ray_y))
-    low, base, shift = _key_layout(scene)
+    return _decode(scene, best)
 
-    # Decode; colour and id gathered once from small tables.
+
+def _decode(scene: Scene, best: jax.Array) -> Frames:
+    """Frames of packed keys `best` (..., C, H, W) uint32 (any leading axes), as `_nearest_key`
+    makes them; colour and id are gathered once from small tables."""
+    low, base, shift = _key_layout(scene)
     idx = best & ((1 << scene.id_bits) - 1)
     hit_any = idx != (1 << scene.id_bits) - 1
     half = (1 << shift) >> 1  # decode t to the middle of its truncated interval
@@ -465,9 +471,11 @@ def make_batch_renderer(
     Args:
       mj_model: the MuJoCo model.
       width, height: image size in pixels.
-      batch_size: B. The "jax" backend works for any B; "warp" is built for exactly B worlds.
-      backend: "jax" (`jax.vmap(render)`, this module's caster) or "warp" (MJX's Warp batch
-        renderer, needs `warp-lang`).
+      batch_size: B. "jax" and "pallas" work for any B; "warp" is built for exactly B worlds.
+      backend: "jax" (`jax.vmap(render)`, this module's caster), "pallas" (the same caster as
+        one fused Pallas kernel with per-tile geom culling, `mjx_reach.render_pallas`: Triton on
+        a GPU, Pallas's interpreter elsewhere, which is slow and meant for tests) or "warp"
+        (MJX's Warp batch renderer, needs `warp-lang`).
       cameras: camera names, in output order.
 
     Returns:
@@ -478,9 +486,13 @@ def make_batch_renderer(
     if backend == "jax":
         scene = make_scene(mj_model, width, height, cameras)
         return jax.vmap(lambda d: render(scene, d))
+    if backend == "pallas":
+        from mjx_reach import render_pallas  # imports this module; loaded only when asked for
+
+        return render_pallas.make_renderer(mj_model, width, height, cameras)
     if backend == "warp":
         return _make_warp_renderer(mj_model, width, height, batch_size, cameras)
-    raise ValueError(f"backend must be 'jax' or 'warp', got {backend!r}")
+    raise ValueError(f"backend must be 'jax', 'pallas' or 'warp', got {backend!r}")
 
 
 _WARP_CONTEXTS: list = []

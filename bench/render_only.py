@@ -1,0 +1,199 @@
+"""Env renders/s of each render backend alone (both cameras), without physics.
+
+For each env count: the pure-JAX caster ("jax"), the fused Pallas kernel ("pallas", one row per
+tile shape and warp count asked for, plus the kernel alone without the decode into rgb) and MJX's
+Warp renderer where warp-lang is installed. Poses are precomputed (random joint angles and ball
+positions); each timed call is one jitted `lax.scan` of `--steps` renders that cycles through
+`--pose-sets` batches of poses and keeps the frames in its carry, as an env step does. First it
+checks the Pallas frames against the JAX caster's on the device (seg agreement, depth error).
+
+    python bench/render_only.py --num-envs 1024 8192                       # GPU
+    python bench/render_only.py --num-envs 8192 --tiles 8x16 16x16 16x32 --warps 1 2 4
+    python bench/render_only.py --num-envs 4 --image-size 16 --steps 2     # CPU smoke test
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import statistics
+import time
+from importlib.resources import files
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from mjx_reach import render, render_pallas
+from mjx_reach.env import CAMERAS
+
+BALL_LOW, BALL_HIGH = (0.15, -0.25, 0.05), (0.4, 0.25, 0.35)
+
+
+def make_poses(m: mujoco.MjModel, num_envs: int, sets: int, seed: int = 0):
+    """(template Data (B, ...), poses): poses are geom_xpos, geom_xmat, cam_xpos, cam_xmat,
+    each (S, B, ...) for S = `sets` batches of random states."""
+    mx = mjx.put_model(m)
+    mocap = m.body_mocapid[m.body("target").id]
+
+    @jax.jit
+    def make(key):
+        k_q, k_ball = jax.random.split(key)
+        qpos = jax.random.uniform(k_q, (num_envs, m.nq), minval=-np.pi, maxval=np.pi)
+        ball = jax.random.uniform(
+            k_ball, (num_envs, 3), minval=jnp.array(BALL_LOW), maxval=jnp.array(BALL_HIGH)
+        )
+
+        def one(q, b):
+            d = mjx.make_data(mx)
+            d = d.replace(qpos=q, mocap_pos=d.mocap_pos.at[mocap].set(b))
+            return mjx.camlight(mx, mjx.kinematics(mx, d))
+
+        return jax.vmap(one)(qpos, ball)
+
+    datas = [make(jax.random.key(seed + i)) for i in range(sets)]
+    poses = tuple(
+        jnp.stack([getattr(d, f) for d in datas])
+        for f in ("geom_xpos", "geom_xmat", "cam_xpos", "cam_xmat")
+    )
+    return datas[0], poses
+
+
+def time_renderer(fn, out_of, template, poses, steps: int, repeats: int):
+    """(renders/s median, best, compile s) of `steps` renders per jitted scan."""
+    sets = poses[0].shape[0]
+    num_envs = poses[0].shape[1]
+
+    def loop(template, poses, carry):
+        def body(carry, i):
+            j = i % sets
+            d = template.replace(
+                geom_xpos=poses[0][j],
+                geom_xmat=poses[1][j],
+                cam_xpos=poses[2][j],
+                cam_xmat=poses[3][j],
+            )
+            return out_of(fn(d)), None
+
+        carry, _ = jax.lax.scan(body, carry, jnp.arange(steps))
+        return carry
+
+    loop = jax.jit(loop)
+    carry0 = jax.eval_shape(lambda d: out_of(fn(d)), template)
+    carry = jnp.zeros(carry0.shape, carry0.dtype)
+    start = time.perf_counter()
+    carry = jax.block_until_ready(loop(template, poses, carry))
+    compile_s = time.perf_counter() - start
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        carry = jax.block_until_ready(loop(template, poses, carry))
+        times.append(time.perf_counter() - start)
+    rate = num_envs * steps / statistics.median(times)
+    return rate, num_envs * steps / min(times), compile_s
+
+
+def check_pallas(m, size, template, renderers) -> list[str]:
+    """Pallas frames against the JAX caster's on this device, one line per renderer."""
+    ref = jax.device_get(jax.jit(render.make_batch_renderer(m, size, size, 1))(template))
+    lines = []
+    for name, pr in renderers.items():
+        got = jax.device_get(jax.jit(pr)(template))
+        same = got.seg == ref.seg
+        rel = np.abs(got.depth - ref.depth)[same] / ref.depth[same]
+        ok = np.mean(same) >= 0.999 and rel.max(initial=0) <= 1e-4
+        lines.append(
+            f"check {name}: seg agrees on {np.mean(same):.5%} of pixels, depth max rel err "
+            f"{rel.max(initial=0):.2e}, rgb equal on "
+            f"{np.mean(np.all(got.rgb == ref.rgb, axis=-1)):.4%}, "
+            f"{len(np.unique(ref.seg)) - 1} geoms in view: {'OK' if ok else 'MISMATCH'}"
+        )
+    return lines
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--num-envs", type=int, nargs="+", default=[1024, 8192])
+    parser.add_argument("--image-size", type=int, default=64)
+    parser.add_argument("--backends", nargs="+", default=["jax", "pallas", "warp"])
+    parser.add_argument(
+        "--tiles",
+        nargs="+",
+        default=[f"{a}x{b}" for a, b in [render_pallas.DEFAULT_TILE]],
+        help="pallas tile shapes, rows x cols (powers of two)",
+    )
+    parser.add_argument("--warps", type=int, nargs="+", default=[render_pallas.DEFAULT_NUM_WARPS])
+    parser.add_argument("--steps", type=int, default=20, help="renders per timed scan")
+    parser.add_argument("--repeats", type=int, default=5, help="timed scans (median reported)")
+    parser.add_argument("--pose-sets", type=int, default=4, help="pose batches cycled through")
+    parser.add_argument("--no-kernel-only", action="store_true", help="skip the keys-only rows")
+    args = parser.parse_args()
+
+    device = jax.devices()[0]
+    print(f"jax {jax.__version__} on {device.platform}: {device.device_kind}")
+    m = mujoco.MjModel.from_xml_path(str(files("mjx_reach") / "assets" / "ur3_reach.xml"))
+    size = args.image_size
+    have_warp = importlib.util.find_spec("warp") is not None
+    if "warp" in args.backends and not have_warp:
+        print("warp: skipped (warp-lang is not installed)")
+    tiles = [tuple(int(s) for s in t.split("x")) for t in args.tiles]
+
+    print(
+        f"{'envs':>6} | {'backend':<34} | {'renders/s':>12} | {'best':>12} | "
+        f"{'ms/batch':>8} | {'tests/px':>8} | {'compile':>7}"
+    )
+    checked = False
+    for num_envs in args.num_envs:
+        template, poses = make_poses(m, num_envs, args.pose_sets)
+        rows = []  # (name, fn, out_of, tests per pixel or None)
+        if "jax" in args.backends:
+            fn = render.make_batch_renderer(m, size, size, num_envs, backend="jax", cameras=CAMERAS)
+            rows.append(("jax caster", fn, lambda f: f.rgb, None))
+        pallas = {}
+        if "pallas" in args.backends:
+            for tile in tiles:
+                for warps in args.warps:
+                    pr = render_pallas.PallasRenderer(
+                        m, size, size, CAMERAS, tile=tile, num_warps=warps
+                    )
+                    name = f"pallas {tile[0]}x{tile[1]} w{warps}"
+                    pallas[name] = pr
+                    tests = float(jnp.mean(jax.jit(pr.tests_per_tile)(template)))
+                    rows.append((name, pr, lambda f: f.rgb, tests))
+                    if not args.no_kernel_only:
+                        rows.append((name + " kernel only", pr.keys, lambda k: k, tests))
+        if "warp" in args.backends and have_warp:
+            fn = render.make_batch_renderer(
+                m, size, size, num_envs, backend="warp", cameras=CAMERAS
+            )
+            rows.append(("warp renderer", fn, lambda f: f.rgb, None))
+        if pallas and not checked:
+            n_check = min(num_envs, 256)
+            small = jax.tree.map(lambda x, n=n_check: x[:n], template)
+            for line in check_pallas(m, size, small, pallas):
+                print(line)
+            checked = True
+        for name, fn, out_of, tests in rows:
+            try:
+                rate, best, compile_s = time_renderer(
+                    fn, out_of, template, poses, args.steps, args.repeats
+                )
+            except Exception as e:  # keep the other rows
+                print(f"{num_envs:>6} | {name:<34} | failed: {type(e).__name__}: {e}")
+                continue
+            t = f"{tests:8.2f}" if tests is not None else f"{'':>8}"
+            print(
+                f"{num_envs:>6} | {name:<34} | {rate:>12,.0f} | {best:>12,.0f} | "
+                f"{1e3 * num_envs / rate:>8.3f} | {t} | {compile_s:>6.1f}s",
+                flush=True,
+            )
+    print(
+        "renders/s: env renders (both cameras) per second, median of the timed scans; "
+        "tests/px: geoms tested per pixel after culling (of 14)"
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,197 @@
+"""Tests of the fused Pallas ray caster (`mjx_reach.render_pallas`) against the plain JAX caster.
+
+On a CPU the kernel runs in Pallas's interpreter (selected automatically), so small images keep
+these quick; the bounding rectangles the kernel culls with are checked at full size in plain JAX.
+"""
+
+from importlib.resources import files
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+
+from mjx_reach import render, render_pallas
+
+SIZE = 32  # tiles of 16 x 16: 4 per camera
+N_STATES = 8
+BALL_LOW, BALL_HIGH = (0.15, -0.25, 0.05), (0.4, 0.25, 0.35)
+
+
+@pytest.fixture(scope="module")
+def mj_model() -> mujoco.MjModel:
+    return mujoco.MjModel.from_xml_path(str(files("mjx_reach") / "assets" / "ur3_reach.xml"))
+
+
+@pytest.fixture(scope="module")
+def make_states(mj_model):
+    """Jitted `(key, n) -> mjx.Data` of n random poses (joints in [-pi, pi], ball in a box)."""
+    mx = mjx.put_model(mj_model)
+    mocap = mj_model.body_mocapid[mj_model.body("target").id]
+
+    def make(key, n):
+        k_q, k_ball = jax.random.split(key)
+        qpos = jax.random.uniform(k_q, (n, mj_model.nq), minval=-jnp.pi, maxval=jnp.pi)
+        ball = jax.random.uniform(
+            k_ball, (n, 3), minval=jnp.array(BALL_LOW), maxval=jnp.array(BALL_HIGH)
+        )
+
+        def one(q, b):
+            d = mjx.make_data(mx)
+            d = d.replace(qpos=q, mocap_pos=d.mocap_pos.at[mocap].set(b))
+            return mjx.camlight(mx, mjx.kinematics(mx, d))
+
+        return jax.vmap(one)(qpos, ball)
+
+    return jax.jit(make, static_argnums=1)
+
+
+@pytest.fixture(scope="module")
+def states(make_states):
+    return make_states(jax.random.key(0), N_STATES)
+
+
+@pytest.fixture(scope="module")
+def reference(mj_model, states) -> render.Frames:
+    fn = jax.jit(render.make_batch_renderer(mj_model, SIZE, SIZE, N_STATES, backend="jax"))
+    return jax.device_get(fn(states))
+
+
+@pytest.fixture(scope="module")
+def traced_pallas(mj_model):
+    """`jit(make_batch_renderer(..., backend="pallas"))` counting its traces."""
+    counter = {"traces": 0}
+    fn = render.make_batch_renderer(mj_model, SIZE, SIZE, N_STATES, backend="pallas")
+
+    def counted(data):
+        counter["traces"] += 1
+        return fn(data)
+
+    return jax.jit(counted), counter
+
+
+@pytest.fixture(scope="module")
+def frames(traced_pallas, states) -> render.Frames:
+    fn, _ = traced_pallas
+    return jax.device_get(fn(states))
+
+
+def _assert_agrees(got: render.Frames, ref: render.Frames) -> None:
+    assert got.rgb.shape == ref.rgb.shape and got.rgb.dtype == np.uint8
+    assert got.depth.dtype == np.float32 and got.seg.dtype == np.int32
+    same = got.seg == ref.seg
+    assert np.mean(same) >= 0.999, np.mean(same)
+    np.testing.assert_allclose(got.depth[same], ref.depth[same], rtol=1e-4)
+    assert np.mean(np.all(got.rgb == ref.rgb, axis=-1)) >= 0.999
+
+
+def test_matches_jax_caster(frames, reference):
+    assert frames.seg.shape == (N_STATES, 2, SIZE, SIZE)
+    _assert_agrees(frames, reference)
+    assert len(np.unique(reference.seg)) >= 8  # the states show most of the arm
+
+
+def test_jits_once(traced_pallas, states, make_states, frames, mj_model):
+    fn, counter = traced_pallas
+    other = make_states(jax.random.key(1), N_STATES)
+    again, new = jax.device_get(fn(states)), jax.device_get(fn(other))
+    assert counter["traces"] == 1
+    np.testing.assert_array_equal(again.seg, frames.seg)
+    ref = jax.jit(render.make_batch_renderer(mj_model, SIZE, SIZE, N_STATES))(other)
+    _assert_agrees(new, jax.device_get(ref))
+
+
+def test_culling_never_changes_a_key(mj_model, states, frames):
+    full = render_pallas.PallasRenderer(mj_model, SIZE, SIZE, cull=False)
+    unculled = jax.device_get(jax.jit(full)(states))
+    for name in ("rgb", "depth", "seg"):
+        np.testing.assert_array_equal(getattr(frames, name), getattr(unculled, name))
+    culled = render_pallas.PallasRenderer(mj_model, 64, 64)
+    tests = np.asarray(jax.jit(culled.tests_per_tile)(states))
+    assert tests.mean() < 0.5 * len(culled.scene.geom_ids)  # most (tile, geom) pairs skipped
+
+
+def test_bounding_rectangles_cover_every_hit(mj_model, make_states):
+    """At full size, in plain JAX: every pixel a geom's test hits lies in its rectangle."""
+    size, n = 64, 96
+    pr = render_pallas.PallasRenderer(mj_model, size, size)
+    sc = pr.scene
+    u = np.arange(size, dtype=np.float32)[None, :]
+    v = np.arange(size, dtype=np.float32)[:, None]
+
+    def outside(d):  # pixels hit outside their geom's rectangle, all geoms and cameras
+        k, slots = render._geom_coefs(sc, d)
+        rects = pr._rects(d)  # (C, G, 4)
+
+        def camera(k, x, y, rects):
+            bad = 0
+            for g, (gtype, size_g) in enumerate(zip(sc.geom_type, sc.geom_size, strict=True)):
+                q = [k[i] for i in slots[g]]
+                hit = render_pallas._geom_key(sc, g, gtype, size_g, q, x, y)
+                r = rects[g]
+                inside = (u >= r[0]) & (u <= r[1]) & (v >= r[2]) & (v <= r[3])
+                bad += jnp.sum((hit != render_pallas.KEY_MISS) & ~inside)
+            return bad
+
+        return jnp.sum(jax.vmap(camera)(k, sc.ray_x, sc.ray_y, rects))
+
+    bad = jax.jit(jax.vmap(outside))(make_states(jax.random.key(2), n))
+    assert int(jnp.sum(bad)) == 0
+
+
+PRIMITIVES_XML = """
+<mujoco>
+  <visual><headlight ambient="0.3 0.3 0.3"/></visual>
+  <worldbody>
+    <light directional="true" dir="0.3 0.2 -1"/>
+    <geom name="floor" type="plane" size="3 3 0.1" rgba="0.4 0.4 0.4 1"/>
+    <geom name="sphere" type="sphere" pos="-0.5 -0.5 0.3" size="0.25" rgba="1 0 0 1"/>
+    <geom name="capsule" type="capsule" fromto="0.2 -0.7 0.2 0.7 -0.2 0.6" size="0.12"/>
+    <geom name="box" type="box" pos="0.5 0.5 0.25" euler="0.3 0.5 0.7" size="0.25 0.15 0.2"/>
+    <geom name="cylinder" type="cylinder" pos="-0.5 0.5 0.3" euler="0.8 0.2 0" size="0.2 0.25"/>
+    <geom name="ellipsoid" type="ellipsoid" pos="0 0 0.35" euler="0.4 0.9 0.1"
+          size="0.3 0.15 0.1"/>
+    <camera name="top" pos="0 -1.2 2.6" xyaxes="1 0 0 0 0.9 0.44"/>
+    <camera name="side" pos="2.2 0.3 0.7" xyaxes="-0.2 1 0 -0.1 0 1" fovy="60"/>
+  </worldbody>
+</mujoco>
+"""
+
+
+def test_all_primitive_types_and_padded_tiles():
+    """Every geom type, a non-square image that the tiles do not divide (padded, then cut)."""
+    m = mujoco.MjModel.from_xml_string(PRIMITIVES_XML)
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    width, height, cams = 56, 40, ("top", "side")
+    data = jax.tree.map(lambda x: x[None], mjx.put_data(m, d))
+    ref = jax.device_get(
+        jax.jit(render.make_batch_renderer(m, width, height, 1, cameras=cams))(data)
+    )
+    pr = render_pallas.PallasRenderer(m, width, height, cams, tile=(16, 16))
+    got = jax.device_get(jax.jit(pr)(data))
+    assert got.seg.shape == (1, 2, height, width)
+    _assert_agrees(got, ref)
+    assert set(np.unique(ref.seg)) - {-1} == set(range(m.ngeom))
+
+
+def test_options_are_checked(mj_model):
+    with pytest.raises(ValueError, match="powers of two"):
+        render_pallas.PallasRenderer(mj_model, 32, 32, tile=(12, 16))
+    with pytest.raises(ValueError, match="num_warps"):
+        render_pallas.PallasRenderer(mj_model, 32, 32, num_warps=3)
+
+
+def test_lowers_to_one_triton_kernel(mj_model, states):
+    """The GPU lowering (Triton IR) is built on any host with jaxlib <= 0.10.2, which keeps
+    Triton's compilation for XLA; later jaxlibs compile during lowering and need the GPU."""
+    from jax._src.lib import version as jaxlib_version
+
+    if jaxlib_version > (0, 10, 2) and jax.default_backend() != "gpu":
+        pytest.skip("this jaxlib compiles Triton kernels at lowering time: needs a GPU")
+    pr = render_pallas.PallasRenderer(mj_model, 64, 64, interpret=False)
+    text = jax.jit(pr).trace(states).lower(lowering_platforms=("cuda",)).as_text()
+    assert text.count("triton") >= 1
+    assert text.count("stablehlo.custom_call") == 1
