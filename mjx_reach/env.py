@@ -65,8 +65,10 @@ class EnvConfig:
     """Render both cameras into `obs["pixels"]`; state-only runs leave it off and pay nothing."""
     image_size: int = 64
     """Height and width of each camera frame."""
-    render_backend: Literal["jax", "warp"] = "jax"
-    """`jax`: the pure-JAX ray caster; `warp`: MJX's Warp batch renderer (needs warp-lang)."""
+    render_backend: Literal["jax", "pallas", "warp"] = "jax"
+    """`jax`: the pure-JAX ray caster; `pallas`: the same caster as one fused Pallas kernel
+    (Triton on a GPU, the slow Pallas interpreter elsewhere); `warp`: MJX's Warp batch renderer
+    (needs warp-lang)."""
 
     def __post_init__(self) -> None:
         if self.episode_length < 1:
@@ -85,8 +87,10 @@ class EnvConfig:
             raise ValueError(f"home_qpos needs {len(ARM_JOINTS)} angles, got {len(self.home_qpos)}")
         if self.image_size < 8:
             raise ValueError(f"image_size must be >= 8, got {self.image_size}")
-        if self.render_backend not in ("jax", "warp"):
-            raise ValueError(f"render_backend must be 'jax' or 'warp', got {self.render_backend!r}")
+        if self.render_backend not in ("jax", "pallas", "warp"):
+            raise ValueError(
+                f"render_backend must be 'jax', 'pallas' or 'warp', got {self.render_backend!r}"
+            )
 
 
 @struct.dataclass
