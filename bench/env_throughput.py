@@ -101,12 +101,12 @@ def main() -> None:
     )
     backends = {"physics only": EnvConfig(image_size=args.image_size)}
     backends["jax caster"] = EnvConfig(image_size=args.image_size, render=True)
-    try:  # the fused Pallas kernel: Triton on a GPU, Pallas's (slow) interpreter elsewhere
+    if jax.default_backend() == "gpu":  # the fused Pallas kernel is a Triton kernel
         backends["pallas caster"] = EnvConfig(
             image_size=args.image_size, render=True, render_backend="pallas"
         )
-    except ValueError as e:
-        print(f"pallas caster: skipped ({e})")
+    else:
+        print("pallas caster: skipped (a GPU kernel; off the GPU it runs in Pallas's interpreter)")
     if importlib.util.find_spec("warp") is not None:
         backends["warp renderer"] = EnvConfig(
             image_size=args.image_size, render=True, render_backend="warp"
