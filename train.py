@@ -176,6 +176,9 @@ def check_finite(metrics: dict[str, float], epoch: int, saver: checkpoint.Checkp
 def train(args: TrainArgs) -> None:
     if args.resume and args.logdir is None:
         raise ValueError("--resume needs --logdir: the run directory to continue")
+    # Check every flag before touching the disk: a rejected command must neither create a run
+    # directory nor, with --overwrite, clear an earlier run's.
+    build_configs(args)
     logdir = args.logdir or default_logdir(args)
     checkpoint.prepare_run_dir(logdir, overwrite=args.overwrite, resume=args.resume)
     ckpt_dir = checkpoint.checkpoint_dir(logdir)
