@@ -4,6 +4,7 @@
     python train.py --num-envs 64 --episodes 3000     # the GPU run of docs/RESULTS.md
     python train.py --reward sparse --demos 64
     python train.py --resume --logdir runs/state-...  # continue a run exactly where it stopped
+    python train.py --pipeline curl --demos 64 --num-envs 64 --buffer-size 100000   # from pixels
     python train.py eval --checkpoint runs/state-... --episodes 1000 --video reach.mp4
 
 The host loop below only calls the jitted epoch (collect + update, one `lax.scan`), logs, saves
@@ -25,7 +26,7 @@ import numpy as np
 import tyro
 from tqdm import tqdm
 
-from mjx_reach import checkpoint, evaluation, logs, sac, training
+from mjx_reach import checkpoint, curl, evaluation, logs, sac, training
 from mjx_reach.env import EnvConfig, ReachEnv
 
 CONFIG_VERSION = 1
@@ -35,8 +36,10 @@ CONFIG_VERSION = 1
 class TrainArgs:
     """Train SAC on the reach task (defaults: a run that shows learning on a 2-core CPU)."""
 
-    pipeline: Literal["state"] = "state"
-    """Observation route: `state` = joint angles + privileged ball position."""
+    pipeline: Literal["state", "image", "curl"] = "state"
+    """Observation route: `state` = joint angles + privileged ball position; `image` = joint
+    angles + both cameras through a conv net trained by the critic (paper's 3rd pipeline);
+    `curl` = the same with CURL's contrastive loss and random crops (4th pipeline)."""
     reward: Literal["continuous", "sparse"] = "continuous"
     """continuous: exp(-d) + 100 within the ball radius; sparse: 1 within it, else 0."""
     num_envs: int = 16
@@ -59,6 +62,11 @@ class TrainArgs:
     """Override the preset's batch size."""
     updates_per_step: int | None = None
     """Override the preset's gradient updates per env step."""
+    buffer_size: int | None = None
+    """Override the preset's replay capacity (transitions); pixel runs store 24.6 kB a frame, so
+    1e5 (the paper's) is 2.5 GB on the device and in every checkpoint."""
+    curl: curl.CurlConfig = curl.CurlConfig()
+    """CURL encoder, crop and contrastive step (curl pipeline only)."""
     steps_per_epoch: int = 100
     """Env steps per jitted epoch (between logs and checkpoints)."""
     logdir: Path | None = None
@@ -96,7 +104,11 @@ def build_configs(args: TrainArgs) -> tuple[training.TrainConfig, EnvConfig, sac
     sac_config = sac.SACConfig.paper() if args.preset == "paper" else cpu_or_gpu_default()
     overrides = {
         k: v
-        for k, v in (("batch_size", args.batch_size), ("updates_per_step", args.updates_per_step))
+        for k, v in (
+            ("batch_size", args.batch_size),
+            ("updates_per_step", args.updates_per_step),
+            ("buffer_size", args.buffer_size),
+        )
         if v is not None
     }
     for name, value in overrides.items():
@@ -133,6 +145,7 @@ def configs_to_json(trainer: training.Trainer) -> dict[str, Any]:
         "train": dataclasses.asdict(trainer.config),
         "env": dataclasses.asdict(trainer.env_config),
         "sac": dataclasses.asdict(trainer.sac_config),
+        "curl": dataclasses.asdict(trainer.curl_config),
     }
 
 
@@ -155,6 +168,8 @@ def trainer_from_json(config: dict[str, Any]) -> training.Trainer:
         config=build(training.TrainConfig, config["train"]),
         env_config=build(EnvConfig, config["env"]),
         sac_config=build(sac.SACConfig, config["sac"]),
+        # Runs saved before CURL existed carry no "curl" entry: the default is what they used.
+        curl_config=build(curl.CurlConfig, config.get("curl", {})),
     )
 
 
@@ -190,7 +205,7 @@ def train(args: TrainArgs) -> None:
                 trainer, config=dataclasses.replace(trainer.config, episodes=args.episodes)
             )
     else:
-        trainer = training.Trainer(*build_configs(args))
+        trainer = training.Trainer(*build_configs(args), curl_config=args.curl)
     cfg = trainer.config
     key = jax.random.key(cfg.seed)
     epoch_fn = jax.jit(trainer.make_epoch(), donate_argnums=0)

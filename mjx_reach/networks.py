@@ -8,8 +8,10 @@ Gaussian with the tanh change-of-variables correction of the log-probability (SA
 Encoders are pluggable: `Actor` and `DoubleCritic` take an `encoder` module that maps the
 observation dict to a feature vector `(B, F)` and is stored under the params key `"encoder"`
 (so a pipeline can copy the critic's encoder into the actor, DrQ/CURL style). The state pipeline's
-encoder is `ConcatEncoder`, identity on the named keys concatenated. This file imports nothing
-else of the project.
+encoder is `ConcatEncoder`, identity on the named keys concatenated; the pixel pipelines' is
+`PixelStateEncoder`: a `ConvEncoder` of both cameras stacked by channel (uint8 in, scaled to
+[0, 1] inside), with the joint angles concatenated after it. This file imports nothing else of
+the project.
 """
 
 from __future__ import annotations
@@ -203,3 +205,104 @@ def sample_tanh_gaussian(
 def deterministic_action(mean: jax.Array) -> jax.Array:
     """The squashed mode used for evaluation: tanh(mean)."""
     return jnp.tanh(mean)
+
+
+# ---- pixel encoders (the paper's third and fourth pipelines) ------------------------------------
+
+PIXEL_ENCODER = "pixel_encoder"
+"""Params key of the convolutional part inside `PixelStateEncoder` (what CURL trains and copies)."""
+
+
+def stack_cameras(pixels: jax.Array) -> jax.Array:
+    """Camera frames stacked by channel: `(..., N, H, W, 3)` -> `(..., H, W, 3N)`.
+
+    The env's `pixels` (front, wrist) become the paper's single (64, 64, 6) image: channels 0-2
+    are the front camera's RGB, 3-5 the wrist camera's. Any dtype (uint8 stays uint8).
+    """
+    x = jnp.moveaxis(pixels, -4, -2)  # (..., H, W, N, 3)
+    return jnp.reshape(x, x.shape[:-2] + (-1,))
+
+
+def center_crop(images: jax.Array, size: int) -> jax.Array:
+    """The central `size` x `size` window of `(..., H, W, C)` images (top-left rounding down)."""
+    height, width = images.shape[-3], images.shape[-2]
+    if size > min(height, width):
+        raise ValueError(f"crop {size} is larger than the {height}x{width} frames")
+    top, left = (height - size) // 2, (width - size) // 2
+    return images[..., top : top + size, left : left + size, :]
+
+
+class ConvEncoder(nn.Module):
+    """Camera frames -> features: 3x3 VALID convs with ReLU, flatten, dense layers, dense out.
+
+    Input is the env's layout `(..., N_cam, H, W, 3)` uint8; the cameras are stacked by channel
+    (`stack_cameras`) and scaled to [0, 1] here, so frames stay uint8 in the replay buffer.
+    Frames larger than `crop_size` are centre-cropped first: training feeds random crops of
+    exactly `crop_size`, acting feeds whole frames, and both then see the same window on average.
+
+    With `strides=(2, 1)` and no hidden layers this is CURL's pixel encoder (Laskin et al. 2020,
+    after SAC-AE): conv stride 2, then stride 1, dense to `features`, LayerNorm, tanh; two convs
+    are the paper's CURL encoder, four CURL's own.
+    """
+
+    filters: Sequence[int] = (32, 32)
+    """Output channels of each conv layer."""
+    strides: Sequence[int] = (2, 1)
+    """Stride of each conv layer (same length as `filters`)."""
+    kernel_size: int = 3
+    hidden_sizes: Sequence[int] = ()
+    """ReLU dense layers between the flattened convs and the output layer."""
+    features: int = 50
+    """Output width."""
+    layer_norm_tanh: bool = True
+    """LayerNorm then tanh on the output (SAC-AE/CURL): bounded features, a steady critic input
+    and bilinear logits that stay in range."""
+    crop_size: int | None = None
+    """Centre-crop larger frames to this side first; None: use frames as they come."""
+
+    @nn.compact
+    def __call__(self, pixels: jax.Array) -> jax.Array:
+        if len(self.filters) != len(self.strides):
+            raise ValueError(f"filters {self.filters} and strides {self.strides} differ in length")
+        x = stack_cameras(pixels)  # (..., H, W, 6)
+        if self.crop_size is not None and x.shape[-2] > self.crop_size:
+            x = center_crop(x, self.crop_size)
+        x = x.astype(jnp.float32) / 255.0
+        for width, stride in zip(self.filters, self.strides, strict=True):
+            x = nn.Conv(
+                width,
+                (self.kernel_size, self.kernel_size),
+                strides=stride,
+                padding="VALID",
+                kernel_init=default_init(),
+            )(x)
+            x = nn.relu(x)
+        x = jnp.reshape(x, x.shape[:-3] + (-1,))
+        for size in self.hidden_sizes:
+            x = nn.relu(nn.Dense(size, kernel_init=default_init())(x))
+        x = nn.Dense(self.features, kernel_init=default_init(1.0))(x)
+        if self.layer_norm_tanh:
+            x = jnp.tanh(nn.LayerNorm()(x))
+        return x
+
+
+class PixelStateEncoder(nn.Module):
+    """obs dict -> concat(pixel features, flat proprioception): the pixel pipelines' encoder.
+
+    The conv part sits under the params key `PIXEL_ENCODER`, so CURL can read and train it alone;
+    the proprioceptive entries (joint angles) join after it, untouched.
+    """
+
+    pixel_encoder: nn.Module
+    """`(..., N_cam, H, W, 3)` uint8 -> `(..., F)`, e.g. `ConvEncoder`."""
+    keys: Sequence[str] = ("joints",)
+    """Flat observation entries concatenated after the pixel features."""
+    pixel_key: str = "pixels"
+
+    @nn.compact
+    def __call__(self, obs: Mapping[str, jax.Array]) -> jax.Array:
+        features = self.pixel_encoder(obs[self.pixel_key])
+        if not self.keys:
+            return features
+        state = flatten_obs(obs, tuple(self.keys), batch_ndim=features.ndim - 1)
+        return jnp.concatenate([features, state], axis=-1)

@@ -3,6 +3,11 @@
 A pipeline names the observation fields the agent sees (and so the replay buffer stores), whether
 the env must render, and the encoder module that turns those fields into features for SAC.
 `state` is the paper's "cheating" baseline: joint angles + the privileged ball position.
+`image` is the third pipeline: both cameras stacked by channel into one (64, 64, 6) frame, 2 convs
+and 2 dense layers, trained by the critic loss alone. `curl` is the fourth: a 2-conv + 1-dense
+encoder to a 50-d latent trained by the critic loss and CURL's contrastive loss (`curl.py`). Both
+pixel pipelines see the joint angles (after the encoder) but never the ball position, which only
+enters the reward; their actors read a stop-gradient copy of the critic's encoder.
 """
 
 from __future__ import annotations
@@ -12,7 +17,7 @@ from collections.abc import Callable
 
 import flax.linen as nn
 
-from mjx_reach import networks
+from mjx_reach import curl, networks
 
 
 @dataclasses.dataclass(frozen=True)
@@ -28,6 +33,24 @@ class Pipeline:
     """Encoder of the obs dict into (B, F) features; None means SAC's flat concatenation."""
     share_encoder: bool = False
     """The actor reads a stop-gradient copy of the critic's encoder (pixel pipelines)."""
+    contrastive: bool = False
+    """The encoder also learns CURL's contrastive loss; the trainer then builds it from its
+    `CurlConfig` (`make_encoder` gives the default one) and keeps a `curl.CurlState`."""
+
+
+def make_image_encoder() -> networks.PixelStateEncoder:
+    """The paper's raw-image network: 2 convs, then 2 dense layers; joints concatenated after.
+
+    The paper gives the layer count and the (64, 64, 6) input, not the sizes (its output is
+    3000-d): 32-channel 3x3 convs of stride 2 (64 -> 31 -> 15 px), a 256 ReLU layer, and a 50-d
+    output with LayerNorm + tanh (the pixel-SAC feature head) are assumed.
+    """
+    return networks.PixelStateEncoder(
+        pixel_encoder=networks.ConvEncoder(
+            filters=(32, 32), strides=(2, 2), hidden_sizes=(256,), features=50
+        ),
+        keys=("joints",),
+    )
 
 
 PIPELINES: dict[str, Pipeline] = {
@@ -36,6 +59,21 @@ PIPELINES: dict[str, Pipeline] = {
         obs_keys=("joints", "target"),
         render=False,
         make_encoder=lambda: networks.ConcatEncoder(keys=("joints", "target")),
+    ),
+    "image": Pipeline(
+        name="image",
+        obs_keys=("joints", "pixels"),
+        render=True,
+        make_encoder=make_image_encoder,
+        share_encoder=True,
+    ),
+    "curl": Pipeline(
+        name="curl",
+        obs_keys=("joints", "pixels"),
+        render=True,
+        make_encoder=curl.make_encoder,
+        share_encoder=True,
+        contrastive=True,
     ),
 }
 

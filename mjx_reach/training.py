@@ -3,8 +3,10 @@
 One epoch is `steps_per_epoch` env steps of `num_envs` envs. Each step: the actor picks actions
 (uniform random until the buffer holds `min_replay_size` transitions), the batched env steps,
 the transition slot goes into the replay buffer, and SAC takes `updates_per_step` gradient steps on
-a `(G, B)` sample. Everything the run needs to continue (env states, agent, buffers, PRNG key,
-episode statistics) lives in one `TrainState` pytree, so a checkpoint of it resumes exactly.
+a `(G, B)` sample (the curl pipeline interleaves each with a contrastive step on random crops,
+`curl.update`, and keeps its key encoder in `TrainState.aux`). Everything the run needs to
+continue (env states, agent, buffers, PRNG key, episode statistics) lives in one `TrainState`
+pytree, so a checkpoint of it resumes exactly.
 
 Imitation (paper: "Imitation Learning"): `demos` expert episodes are recorded before training and
 either written into the replay buffer (`prefill`, the paper's way) or kept in their own buffer
@@ -22,7 +24,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from mjx_reach import expert, replay, sac
+from mjx_reach import curl, expert, replay, sac
 from mjx_reach.env import EnvConfig, ReachEnv, State, VecReachEnv
 from mjx_reach.pipelines import Pipeline, get_pipeline
 
@@ -32,7 +34,9 @@ class TrainConfig:
     """How one training run collects, learns and counts. Frozen and JSON-able (checkpoints)."""
 
     pipeline: str = "state"
-    """Observation route into SAC: `state` (joints + privileged ball position)."""
+    """Observation route into SAC: `state` (joints + privileged ball position), `image` (joints +
+    both cameras, conv encoder trained by the critic) or `curl` (the same + CURL's contrastive
+    loss)."""
     num_envs: int = 16
     """Envs stepped together."""
     episodes: int = 1_000
@@ -90,6 +94,8 @@ class TrainState:
     stats: EpisodeStats
     key: jax.Array
     env_steps: jax.Array  # () int32, env steps taken by each env
+    aux: curl.CurlState | None = None
+    """Learner state beside SAC's: CURL's key encoder, W and optimizer (curl pipeline only)."""
 
 
 def _record(stats: EpisodeStats, ended: jax.Array, success: jax.Array, distance: jax.Array):
@@ -130,6 +136,8 @@ class Trainer:
     config: TrainConfig
     env_config: EnvConfig
     sac_config: sac.SACConfig
+    curl_config: curl.CurlConfig = curl.CurlConfig()
+    """Encoder, crops and contrastive step of the curl pipeline (ignored by the others)."""
 
     @property
     def pipeline(self) -> Pipeline:
@@ -146,13 +154,22 @@ class Trainer:
         env_key, agent_key, demo_key, key = jax.random.split(key, 4)
         env_state = vec.reset(env_key)
         obs = _select(env_state.obs, pipe.obs_keys)
+        if pipe.contrastive:
+            self.curl_config.check_frames(env.config.image_size)
+            encoder = curl.make_encoder(self.curl_config)
+        else:
+            encoder = pipe.make_encoder()
         agent = sac.init(
             agent_key,
             obs,
             env.action_size,
             dataclasses.replace(self.sac_config, share_encoder=pipe.share_encoder),
-            encoder=pipe.make_encoder(),
+            encoder=encoder,
         )
+        aux = None
+        if pipe.contrastive:
+            # A key of its own, folded from the agent's so the other streams stay as they were.
+            aux = curl.init(jax.random.fold_in(agent_key, 1), agent, self.curl_config)
         example = replay.make_step(obs, jnp.zeros((cfg.num_envs, env.action_size)), env_state)
         buffer = replay.init(example, self.sac_config.buffer_size)
         demo_buffer = None
@@ -179,6 +196,7 @@ class Trainer:
             stats=stats,
             key=key,
             env_steps=jnp.zeros((), jnp.int32),
+            aux=aux,
         )
 
     def make_epoch(self) -> Callable[[TrainState], tuple[TrainState, dict[str, jax.Array]]]:
@@ -197,11 +215,16 @@ class Trainer:
 
         def learn(state: TrainState, key: jax.Array):
             batch_key, update_key = jax.random.split(key)
-            return sac.update(state.agent, sample(state, batch_key), update_key)
+            batch = sample(state, batch_key)
+            if state.aux is not None:  # CURL: crops + SAC + contrastive step, interleaved
+                return curl.update(state.agent, state.aux, batch, update_key)
+            agent, metrics = sac.update(state.agent, batch, update_key)
+            return agent, None, metrics
 
         def skip(state: TrainState, key: jax.Array):
-            metrics = jax.eval_shape(learn, state, key)[1]
-            return state.agent, jax.tree.map(lambda m: jnp.zeros(m.shape, m.dtype), metrics)
+            metrics = jax.eval_shape(learn, state, key)[2]
+            zeros = jax.tree.map(lambda m: jnp.zeros(m.shape, m.dtype), metrics)
+            return state.agent, state.aux, zeros
 
         def step(state: TrainState, _) -> tuple[TrainState, dict[str, jax.Array]]:
             key, act_key, random_key, learn_key = jax.random.split(state.key, 4)
@@ -213,7 +236,7 @@ class Trainer:
             env_state = vec.step(state.env, action)
             buffer = replay.add(state.buffer, replay.make_step(obs, action, env_state))
             state = state.replace(env=env_state, buffer=buffer, key=key)
-            agent, metrics = jax.lax.cond(warm, learn, skip, state, learn_key)
+            agent, aux, metrics = jax.lax.cond(warm, learn, skip, state, learn_key)
             # An episode ends at a `done` state (reset states are never done).
             stats = _record(
                 state.stats,
@@ -227,7 +250,7 @@ class Trainer:
                 "env/distance": jnp.mean(env_state.metrics["distance"]),
                 "train/updating": warm.astype(jnp.float32),
             }
-            state = state.replace(agent=agent, stats=stats, env_steps=state.env_steps + 1)
+            state = state.replace(agent=agent, aux=aux, stats=stats, env_steps=state.env_steps + 1)
             return state, metrics
 
         def epoch(state: TrainState) -> tuple[TrainState, dict[str, jax.Array]]:

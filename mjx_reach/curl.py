@@ -1,0 +1,356 @@
+"""CURL: contrastive unsupervised representations for RL (Laskin, Srinivas, Abbeel 2020), the
+paper's fourth pipeline, as pure functions over a `CurlState` pytree.
+
+Per gradient step, on a replay batch whose frames are uint8 `(B, 2, H, W, 3)` (front, wrist):
+
+    views:   o_q = crop(o), o_k = crop'(o), o'_q = crop''(o')   three independent random crops
+    SAC:     critic, actor, temperature and target steps on (o_q, a, r, o'_q)  (sac.gradient_step)
+    CURL:    q = f_theta(o_q),  k = sg(f_xi(o_k)),  logits_ij = q_i^T W k_j - max_j q_i^T W k_j
+             L = -mean_i log softmax(logits_i)_i      (InfoNCE, the positive of row i is column i)
+             (theta, W) <- Adam step on L;  xi <- tau_k theta + (1 - tau_k) xi   (momentum encoder)
+
+`f_theta` is the critic's own conv encoder (params `critic_params["encoder"]["pixel_encoder"]`), so
+the encoder learns from the critic loss and the contrastive loss; the actor reads a stop-gradient
+copy of it (`SACConfig.share_encoder`), refreshed after every CURL step. As in the CURL code, the
+contrastive loss has its own optimizer step after the SAC step, over the encoder and W.
+
+Differences from the CURL code, on purpose: the momentum key encoder `f_xi` is kept here
+(`CurlState.key_params`) apart from the target critic's encoder, which follows SAC's Polyak
+average like the rest of the target critic (CURL shares them and moves the target encoder at
+0.05); one Adam over (encoder, W) instead of two over overlapping parameter sets; the actor copies
+the whole encoder (CURL ties only the convs and trains an actor-owned dense layer).
+
+Random crop: each frame is edge-padded by `pad` pixels and a `crop_size` window is cut at a
+random offset (`jax.lax.dynamic_slice`, vmapped with one key per frame; both cameras of a frame
+share the offset, as for the stacked (H, W, 6) image). The default pads 4 and crops back to the
+frame size (DrQ's +-4 px shift; 64 -> 64): the encoder sees whole frames when acting, which is
+exactly the centre crop of the padded frame, and the ball can be anywhere in the frame. Setting
+`pad=0, crop_size=56` gives CURL's crop from a larger render instead (64 -> 56); the encoder then
+centre-crops whole frames to 56 when acting (`networks.ConvEncoder.crop_size`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Literal
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from mjx_reach import networks, sac
+
+Metrics = dict[str, jax.Array]
+
+
+@dataclasses.dataclass(frozen=True)
+class CurlConfig:
+    """CURL encoder, augmentation and contrastive update. Frozen and JSON-able (checkpoints)."""
+
+    encoder: Literal["paper", "curl"] = "paper"
+    """`paper`: 2 convs (stride 2, 1) + 1 dense to `latent_dim` (the paper's CURL encoder);
+    `curl`: CURL's own 4 convs (stride 2, 1, 1, 1) + dense."""
+    num_filters: int = 32
+    """Channels of every conv layer."""
+    latent_dim: int = 50
+    """Width of the encoder output, the contrastive latent and the SAC features (+ joints)."""
+    layer_norm_tanh: bool = True
+    """LayerNorm + tanh on the latent (CURL's encoder head)."""
+    pad: int = 4
+    """Edge padding (px) of each frame before the random crop."""
+    crop_size: int | None = None
+    """Side of the random crop; None: the frame size (pad and crop back, DrQ's shift)."""
+    lr: float = 1e-3
+    """Adam learning rate of the contrastive step over the encoder and W (CURL's encoder_lr)."""
+    key_tau: float = 0.05
+    """Momentum (EMA) step size of the key encoder (CURL's encoder_tau)."""
+
+    def __post_init__(self) -> None:
+        if self.encoder not in ("paper", "curl"):
+            raise ValueError(f"encoder must be 'paper' or 'curl', got {self.encoder!r}")
+        for name in ("num_filters", "latent_dim"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.pad < 0:
+            raise ValueError(f"pad must be >= 0, got {self.pad}")
+        if self.crop_size is not None and self.crop_size < 1:
+            raise ValueError(f"crop_size must be >= 1 or None, got {self.crop_size}")
+        if not 0.0 < self.key_tau <= 1.0:
+            raise ValueError(f"key_tau must be in (0, 1], got {self.key_tau}")
+        if self.lr <= 0:
+            raise ValueError(f"lr must be > 0, got {self.lr}")
+
+    @property
+    def strides(self) -> tuple[int, ...]:
+        return (2, 1) if self.encoder == "paper" else (2, 1, 1, 1)
+
+    def check_frames(self, image_size: int) -> None:
+        """ValueError unless a crop of `crop_size` fits `image_size` frames (so acting can
+        centre-crop whole frames to what training sees) and the convs leave >= 1 pixel."""
+        size = image_size if self.crop_size is None else self.crop_size
+        if size > image_size:
+            raise ValueError(
+                f"curl crop_size {size} must be <= the {image_size} px frames (pad {self.pad})"
+            )
+        for stride in self.strides:
+            size = (size - 3) // stride + 1
+        if size < 1:
+            raise ValueError(
+                f"{image_size} px frames are too small for the {self.encoder!r} encoder's convs"
+            )
+
+
+def make_pixel_encoder(cfg: CurlConfig) -> networks.ConvEncoder:
+    """The conv encoder `f` of frames `(..., 2, H, W, 3)` uint8 -> latent `(..., latent_dim)`."""
+    return networks.ConvEncoder(
+        filters=(cfg.num_filters,) * len(cfg.strides),
+        strides=cfg.strides,
+        hidden_sizes=(),
+        features=cfg.latent_dim,
+        layer_norm_tanh=cfg.layer_norm_tanh,
+        crop_size=cfg.crop_size,
+    )
+
+
+def make_encoder(cfg: CurlConfig = CurlConfig()) -> networks.PixelStateEncoder:
+    """SAC's encoder for the curl pipeline: concat(f(pixels), joints)."""
+    return networks.PixelStateEncoder(pixel_encoder=make_pixel_encoder(cfg), keys=("joints",))
+
+
+# ---- augmentation -------------------------------------------------------------------------------
+
+
+def _pad_frames(images: jax.Array, pad: int) -> jax.Array:
+    """Edge-pad the H and W axes (-3, -2) of `(..., H, W, C)` by `pad` on each side."""
+    if pad == 0:
+        return images
+    widths = [(0, 0)] * (images.ndim - 3) + [(pad, pad), (pad, pad), (0, 0)]
+    return jnp.pad(images, widths, mode="edge")
+
+
+def _crop_at(image: jax.Array, top: jax.Array, left: jax.Array, size: int) -> jax.Array:
+    """The `size` x `size` window of one frame `(..., H, W, C)` at (top, left)."""
+    lead = image.ndim - 3
+    starts = (0,) * lead + (top, left, 0)
+    return jax.lax.dynamic_slice(image, starts, image.shape[:lead] + (size, size, image.shape[-1]))
+
+
+def random_crop(key: jax.Array, images: jax.Array, size: int | None, pad: int) -> jax.Array:
+    """Pad by edge, then a random `size` x `size` window per frame (one key per frame).
+
+    Args:
+        key: PRNG key, split into one key per leading index.
+        images: `(N, ..., H, W, C)`; axes between N and H (e.g. the 2 cameras) share the offset.
+        size: side of the crop; None: H (pad and crop back).
+        pad: edge padding on each side of H and W.
+
+    Returns:
+        `(N, ..., size, size, C)`, same dtype.
+    """
+    height, width = images.shape[-3], images.shape[-2]
+    size = height if size is None else size
+    span_h, span_w = height + 2 * pad - size, width + 2 * pad - size
+    if min(span_h, span_w) < 0:
+        raise ValueError(f"crop {size} does not fit {height}x{width} frames padded by {pad}")
+    padded = _pad_frames(images, pad)
+    keys = jax.random.split(key, images.shape[0])
+
+    def one(k: jax.Array, image: jax.Array) -> jax.Array:
+        k_top, k_left = jax.random.split(k)
+        top = jax.random.randint(k_top, (), 0, span_h + 1)
+        left = jax.random.randint(k_left, (), 0, span_w + 1)
+        return _crop_at(image, top, left, size)
+
+    return jax.vmap(one)(keys, padded)
+
+
+def center_crop(images: jax.Array, size: int | None, pad: int) -> jax.Array:
+    """The window `random_crop` centres on: the middle offset of the padded frame.
+
+    For `size <= H` this equals the centre crop of the unpadded frame (the encoder's acting path,
+    `networks.center_crop`); with `size = H` it is the frame itself.
+    """
+    height, width = images.shape[-3], images.shape[-2]
+    size = height if size is None else size
+    padded = _pad_frames(images, pad)
+    top, left = (height + 2 * pad - size) // 2, (width + 2 * pad - size) // 2
+    return padded[..., top : top + size, left : left + size, :]
+
+
+def augment(key: jax.Array, batch: sac.Batch, cfg: CurlConfig) -> tuple[dict[str, Any], jax.Array]:
+    """Three independent crops: the query view of `obs` and of `next_obs` (for SAC and InfoNCE)
+    and the key view of `obs`. Returns the cropped batch and the key view `(B, 2, S, S, 3)`."""
+    k_query, k_next, k_key = jax.random.split(key, 3)
+    pixels = batch["obs"]["pixels"]
+    obs = {**batch["obs"], "pixels": random_crop(k_query, pixels, cfg.crop_size, cfg.pad)}
+    next_pixels = random_crop(k_next, batch["next_obs"]["pixels"], cfg.crop_size, cfg.pad)
+    next_obs = {**batch["next_obs"], "pixels": next_pixels}
+    positive = random_crop(k_key, pixels, cfg.crop_size, cfg.pad)
+    return {**batch, "obs": obs, "next_obs": next_obs}, positive
+
+
+# ---- InfoNCE and the momentum encoder -----------------------------------------------------------
+
+
+def info_nce_logits(query: jax.Array, key: jax.Array, w: jax.Array) -> jax.Array:
+    """Bilinear similarities `q_i^T W k_j` minus each row's max: `(B, Z), (B, Z), (Z, Z) -> (B, B)`.
+
+    The row max carries no gradient (it cancels in the softmax); subtracting it keeps exp finite.
+    """
+    logits = query @ (w @ key.T)  # (B, B)
+    return logits - jax.lax.stop_gradient(jnp.max(logits, axis=1, keepdims=True))
+
+
+def info_nce_loss(logits: jax.Array, mask: jax.Array | None = None) -> jax.Array:
+    """Cross-entropy of each row against label `i` (its own positive), (masked) mean over rows."""
+    labels = jnp.arange(logits.shape[0])
+    per_row = optax.softmax_cross_entropy_with_integer_labels(logits, labels)
+    if mask is None:
+        return jnp.mean(per_row)
+    return jnp.sum(per_row * mask) / jnp.maximum(jnp.sum(mask), 1.0)
+
+
+def ema_update(online: Any, target: Any, tau: float) -> Any:
+    """Momentum update `target <- tau * online + (1 - tau) * target`, leaf by leaf."""
+    return optax.incremental_update(online, target, step_size=tau)
+
+
+# ---- state and update ---------------------------------------------------------------------------
+
+
+@struct.dataclass
+class CurlState:
+    """What CURL learns besides SAC: the momentum key encoder, W and their optimizer.
+
+    The query encoder is not here: it is the critic's (`critic_params["encoder"]
+    ["pixel_encoder"]` of the `SACState`), so one copy of it is trained by both losses.
+    """
+
+    key_params: Any
+    """Momentum (key) encoder params, same tree as the critic's pixel encoder."""
+    w: jax.Array
+    """(latent_dim, latent_dim) bilinear similarity."""
+    opt_state: optax.OptState
+    """Adam over `{"encoder": query encoder params, "w": w}`."""
+    step: jax.Array
+    """Contrastive steps taken (int32)."""
+    config: CurlConfig = struct.field(pytree_node=False)
+
+
+def make_optimizer(cfg: CurlConfig) -> optax.GradientTransformation:
+    return optax.adam(cfg.lr)
+
+
+def query_params(agent: sac.SACState) -> Any:
+    """The critic's pixel encoder params (the query encoder)."""
+    encoder = agent.critic_params.get("encoder", {})
+    if networks.PIXEL_ENCODER not in encoder:
+        raise ValueError(
+            "CURL needs a critic encoder with a pixel part under "
+            f"params['encoder'][{networks.PIXEL_ENCODER!r}] (networks.PixelStateEncoder)"
+        )
+    return encoder[networks.PIXEL_ENCODER]
+
+
+def init(key: jax.Array, agent: sac.SACState, cfg: CurlConfig = CurlConfig()) -> CurlState:
+    """Key encoder = a copy of the critic's pixel encoder; W ~ U[0, 1) as in the CURL code."""
+    encoder = query_params(agent)
+    w = jax.random.uniform(key, (cfg.latent_dim, cfg.latent_dim), jnp.float32)
+    return CurlState(
+        key_params=encoder,
+        w=w,
+        opt_state=make_optimizer(cfg).init({"encoder": encoder, "w": w}),
+        step=jnp.zeros((), jnp.int32),
+        config=cfg,
+    )
+
+
+def _with_query_params(agent: sac.SACState, encoder: Any) -> sac.SACState:
+    """`agent` with a new critic pixel encoder, copied into the actor when it shares it."""
+    critic_encoder = {**agent.critic_params["encoder"], networks.PIXEL_ENCODER: encoder}
+    agent = agent.replace(critic_params={**agent.critic_params, "encoder": critic_encoder})
+    if agent.config.share_encoder:
+        agent = agent.replace(actor_params={**agent.actor_params, "encoder": critic_encoder})
+    return agent
+
+
+def contrastive_loss(
+    params: dict[str, Any],
+    state: CurlState,
+    query_obs: jax.Array,
+    key_obs: jax.Array,
+    mask: jax.Array | None = None,
+) -> tuple[jax.Array, Metrics]:
+    """InfoNCE of query view against key view.
+
+    Args:
+        params: `{"encoder": query encoder params, "w": W}` (what the gradient is taken over).
+        state: supplies the key encoder.
+        query_obs, key_obs: `(B, 2, S, S, 3)` uint8, two crops of the same frames.
+        mask: optional `(B,)` row weights.
+    """
+    encoder = make_pixel_encoder(state.config)
+    query = encoder.apply({"params": params["encoder"]}, query_obs)  # (B, Z)
+    key = jax.lax.stop_gradient(encoder.apply({"params": state.key_params}, key_obs))
+    logits = info_nce_logits(query, key, params["w"])
+    loss = info_nce_loss(logits, mask)
+    hit = (jnp.argmax(logits, axis=1) == jnp.arange(logits.shape[0])).astype(jnp.float32)
+    accuracy = jnp.mean(hit) if mask is None else jnp.sum(hit * mask) / jnp.maximum(mask.sum(), 1)
+    return loss, {"train/curl_loss": loss, "train/curl_accuracy": accuracy}
+
+
+def contrastive_step(
+    agent: sac.SACState,
+    state: CurlState,
+    query_obs: jax.Array,
+    key_obs: jax.Array,
+    mask: jax.Array | None = None,
+) -> tuple[sac.SACState, CurlState, Metrics]:
+    """One Adam step of InfoNCE over (critic encoder, W), then the key encoder's EMA step."""
+    tx = make_optimizer(state.config)
+    params = {"encoder": query_params(agent), "w": state.w}
+    grads, metrics = jax.grad(contrastive_loss, has_aux=True)(
+        params, state, query_obs, key_obs, mask
+    )
+    updates, opt_state = tx.update(grads, state.opt_state, params)
+    params = optax.apply_updates(params, updates)
+    state = state.replace(
+        key_params=ema_update(params["encoder"], state.key_params, state.config.key_tau),
+        w=params["w"],
+        opt_state=opt_state,
+        step=state.step + 1,
+    )
+    return _with_query_params(agent, params["encoder"]), state, metrics
+
+
+def gradient_step(
+    agent: sac.SACState, state: CurlState, batch: sac.Batch, key: jax.Array
+) -> tuple[sac.SACState, CurlState, Metrics]:
+    """Crop, one SAC step on the query views, then one contrastive step (a (B, ...) batch)."""
+    crop_key, sac_key = jax.random.split(key)
+    batch, positive = augment(crop_key, batch, state.config)
+    agent, metrics = sac.gradient_step(agent, batch, sac_key)
+    agent, state, curl_metrics = contrastive_step(
+        agent, state, batch["obs"]["pixels"], positive, batch.get("mask")
+    )
+    return agent, state, {**metrics, **curl_metrics}
+
+
+def update(
+    agent: sac.SACState, state: CurlState, batch: sac.Batch, key: jax.Array
+) -> tuple[sac.SACState, CurlState, Metrics]:
+    """G CURL-SAC gradient steps over a (G, B, ...) batch by `lax.scan`; metrics averaged.
+
+    Crops are cut inside the scan, so only one step's views are in memory at a time.
+    """
+    num_steps = jax.tree.leaves(batch)[0].shape[0]
+    keys = jax.random.split(key, num_steps)
+
+    def body(carry, xs):
+        agent, state = carry
+        agent, state, metrics = gradient_step(agent, state, *xs)
+        return (agent, state), metrics
+
+    (agent, state), metrics = jax.lax.scan(body, (agent, state), (batch, keys))
+    return agent, state, jax.tree.map(jnp.mean, metrics)

@@ -1,0 +1,390 @@
+"""CURL and the image pipeline: InfoNCE vs NumPy, crops, momentum update, the actor's stop-gradient,
+and tiny curl / image training runs (one trace, finite losses, checkpoint restore + evaluation).
+
+The pure parts run on synthetic 16x16 frames. The training runs compile a whole epoch (MJX step,
+both cameras, SAC + CURL updates) once per trainer, shared by the tests through module fixtures.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mjx_reach import checkpoint, curl, evaluation, networks, sac, training
+from mjx_reach.env import EnvConfig
+
+# About halves the CPU compiles; every comparison is between runs of the same compiled functions.
+FAST_COMPILE = {"xla_backend_optimization_level": 0}
+
+SIZE = 16  # frame side of every test here
+B = 8
+CURL_CONFIG = curl.CurlConfig(num_filters=8, latent_dim=16)
+SAC_CONFIG = sac.SACConfig(
+    batch_size=B,
+    updates_per_step=2,
+    actor_hidden=(16,),
+    critic_hidden=(16,),
+    buffer_size=400,
+    min_replay_size=4,
+)
+ENV_CONFIG = EnvConfig(image_size=SIZE, episode_length=8)
+CURL_TRAINER = training.Trainer(
+    training.TrainConfig(pipeline="curl", num_envs=2, steps_per_epoch=5),
+    ENV_CONFIG,
+    SAC_CONFIG,
+    CURL_CONFIG,
+)
+IMAGE_TRAINER = dataclasses.replace(
+    CURL_TRAINER, config=dataclasses.replace(CURL_TRAINER.config, pipeline="image")
+)
+SAC_LOSS_KEYS = ("train/critic_loss", "train/actor_loss", "train/alpha_loss")
+CURL_KEYS = ("train/curl_loss", "train/curl_accuracy")
+
+
+def _jit(fn: Callable, **kwargs: Any) -> Callable:
+    return jax.jit(fn, compiler_options=FAST_COMPILE, **kwargs)
+
+
+# Jitted once for the module: op-by-op dispatch would spend the suite compiling.
+_crop = _jit(curl.random_crop, static_argnums=(2, 3))
+_contrastive_step = _jit(curl.contrastive_step)
+
+
+@functools.partial(jax.jit, static_argnums=(1, 2))
+def _frames(key: jax.Array, n: int = B, size: int = SIZE) -> jax.Array:
+    """(n, 2, size, size, 3) uint8 random camera frames."""
+    return jax.random.randint(key, (n, 2, size, size, 3), 0, 256).astype(jnp.uint8)
+
+
+def _leaves(tree: Any) -> list[np.ndarray]:
+    """Host copies of the leaves; typed PRNG keys as their raw key data."""
+    return [
+        np.asarray(
+            jax.random.key_data(x) if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) else x
+        )
+        for x in jax.tree.leaves(tree)
+    ]
+
+
+def _trees_equal(a: Any, b: Any) -> bool:
+    la, lb = _leaves(a), _leaves(b)
+    return len(la) == len(lb) and all(np.array_equal(x, y) for x, y in zip(la, lb, strict=True))
+
+
+# --- InfoNCE -------------------------------------------------------------------------------------
+
+
+def _numpy_info_nce(q: np.ndarray, k: np.ndarray, w: np.ndarray, mask: np.ndarray | None):
+    q, k, w = (np.asarray(x, np.float64) for x in (q, k, w))
+    logits = np.einsum("iz,zy,jy->ij", q, w, k)
+    logits = logits - logits.max(axis=1, keepdims=True)
+    log_softmax = logits - np.log(np.exp(logits).sum(axis=1, keepdims=True))
+    per_row = -np.diag(log_softmax)
+    mask = np.ones(len(q)) if mask is None else np.asarray(mask, np.float64)
+    return logits, (per_row * mask).sum() / mask.sum()
+
+
+def test_info_nce_logits_and_loss_match_numpy():
+    kq, kk, kw, km = jax.random.split(jax.random.key(0), 4)
+    q = jax.random.normal(kq, (6, 5))
+    k = jax.random.normal(kk, (6, 5))
+    w = jax.random.uniform(kw, (5, 5))
+    mask = (jax.random.uniform(km, (6,)) < 0.7).astype(jnp.float32).at[0].set(1.0)
+    logits = _jit(curl.info_nce_logits)(q, k, w)
+    ref_logits, ref_loss = _numpy_info_nce(q, k, w, None)
+    np.testing.assert_allclose(logits, ref_logits, rtol=1e-5, atol=1e-5)
+    assert np.allclose(np.max(np.asarray(logits), axis=1), 0.0)
+    np.testing.assert_allclose(curl.info_nce_loss(logits), ref_loss, rtol=1e-5)
+    _, ref_masked = _numpy_info_nce(q, k, w, mask)
+    np.testing.assert_allclose(curl.info_nce_loss(logits, mask), ref_masked, rtol=1e-5)
+    # Positives on the diagonal far above the rest: the loss goes to 0.
+    assert float(curl.info_nce_loss(100.0 * jnp.eye(6))) < 1e-6
+
+
+# --- augmentation --------------------------------------------------------------------------------
+
+
+def test_stack_cameras_puts_front_then_wrist_channels():
+    frames = _frames(jax.random.key(1), n=2)
+    stacked = networks.stack_cameras(frames)
+    assert stacked.shape == (2, SIZE, SIZE, 6) and stacked.dtype == jnp.uint8
+    np.testing.assert_array_equal(stacked[..., :3], frames[:, 0])
+    np.testing.assert_array_equal(stacked[..., 3:], frames[:, 1])
+
+
+def _find_offset(crop: np.ndarray, padded: np.ndarray, size: int) -> tuple[int, int]:
+    """The (top, left) at which `crop` (2, S, S, 3) sits in `padded` (2, H', W', 3)."""
+    hits = [
+        (t, l)
+        for t in range(padded.shape[1] - size + 1)
+        for l in range(padded.shape[2] - size + 1)  # noqa: E741
+        if np.array_equal(padded[:, t : t + size, l : l + size], crop)
+    ]
+    assert hits, "the crop is no window of the padded frame"
+    return hits[0]
+
+
+def test_random_crop_keeps_shape_varies_with_key_and_is_a_window():
+    frames = _frames(jax.random.key(2))
+    crop = _crop
+    a = crop(jax.random.key(3), frames, None, 4)
+    b = crop(jax.random.key(4), frames, None, 4)
+    assert a.shape == frames.shape and a.dtype == jnp.uint8
+    np.testing.assert_array_equal(a, crop(jax.random.key(3), frames, None, 4))
+    assert not np.array_equal(a, b)
+    padded = np.pad(np.asarray(frames), [(0, 0), (0, 0), (4, 4), (4, 4), (0, 0)], mode="edge")
+    offsets = {_find_offset(np.asarray(a[i]), padded[i], SIZE) for i in range(B)}
+    # One key per frame: the frames of one batch are not all shifted alike.
+    assert len(offsets) > 1 and all(0 <= t <= 8 and 0 <= l <= 8 for t, l in offsets)  # noqa: E741
+    smaller = crop(jax.random.key(5), frames, 12, 0)
+    assert smaller.shape == (B, 2, 12, 12, 3)
+
+
+def test_center_crop_is_deterministic_and_matches_the_acting_path():
+    frames = _frames(jax.random.key(6))
+    # Pad and crop back: the centre crop is the frame itself.
+    np.testing.assert_array_equal(curl.center_crop(frames, None, 4), frames)
+    np.testing.assert_array_equal(curl.center_crop(frames, SIZE, 4), frames)
+    # A smaller crop: the middle window, with or without padding, as the encoder cuts it.
+    expected = np.asarray(frames)[:, :, 2:14, 2:14]
+    for pad in (0, 4):
+        np.testing.assert_array_equal(curl.center_crop(frames, 12, pad), expected)
+    stacked = networks.stack_cameras(frames)
+    np.testing.assert_array_equal(
+        networks.center_crop(stacked, 12), networks.stack_cameras(jnp.asarray(expected))
+    )
+
+
+def test_encoder_centre_crops_whole_frames_to_the_training_crop():
+    """Acting on whole frames = acting on their centre crop (what training is centred on)."""
+    frames = _frames(jax.random.key(7), n=3)
+    encoder = curl.make_pixel_encoder(dataclasses.replace(CURL_CONFIG, pad=0, crop_size=12))
+    params = _jit(encoder.init)(jax.random.key(8), frames[:, :, :12, :12])
+    apply = _jit(encoder.apply)
+    whole = apply(params, frames)
+    cropped = apply(params, curl.center_crop(frames, 12, 0))
+    np.testing.assert_allclose(whole, cropped, rtol=1e-6)
+    assert whole.shape == (3, CURL_CONFIG.latent_dim)
+
+
+def test_crop_and_encoder_sizes_are_checked():
+    with pytest.raises(ValueError, match="crop_size"):
+        dataclasses.replace(CURL_CONFIG, crop_size=20).check_frames(SIZE)
+    with pytest.raises(ValueError, match="too small"):
+        dataclasses.replace(CURL_CONFIG, encoder="curl").check_frames(8)
+    dataclasses.replace(CURL_CONFIG, encoder="curl").check_frames(SIZE)
+    with pytest.raises(ValueError, match="encoder"):
+        curl.CurlConfig(encoder="resnet")
+    with pytest.raises(ValueError, match="does not fit"):
+        curl.random_crop(jax.random.key(0), _frames(jax.random.key(1)), 20, 1)
+
+
+# --- momentum encoder ----------------------------------------------------------------------------
+
+
+def test_ema_update_moves_the_key_encoder_by_exactly_tau():
+    k1, k2 = jax.random.split(jax.random.key(9))
+    online = {"a": jax.random.normal(k1, (4, 3)), "b": {"c": jnp.arange(5.0)}}
+    target = {"a": jax.random.normal(k2, (4, 3)), "b": {"c": jnp.zeros(5)}}
+    new = curl.ema_update(online, target, 0.05)
+    for o, t, n in zip(_leaves(online), _leaves(target), _leaves(new), strict=True):
+        np.testing.assert_allclose(n - t, 0.05 * (o - t), rtol=1e-6, atol=1e-7)
+
+
+# --- SAC + CURL on a synthetic batch -------------------------------------------------------------
+
+
+def _obs(key: jax.Array, lead: tuple[int, ...] = (B,)) -> dict[str, jax.Array]:
+    k1, k2 = jax.random.split(key)
+    frames = jax.random.randint(k2, lead + (2, SIZE, SIZE, 3), 0, 256).astype(jnp.uint8)
+    return {"joints": jax.random.normal(k1, lead + (6,)), "pixels": frames}
+
+
+def _batch(key: jax.Array, lead: tuple[int, ...] = (B,)) -> dict[str, Any]:
+    keys = jax.random.split(key, 4)
+    return {
+        "obs": _obs(keys[0], lead),
+        "action": jax.random.uniform(keys[1], lead + (6,), minval=-1.0, maxval=1.0),
+        "reward": jax.random.normal(keys[2], lead),
+        "terminal": jnp.zeros(lead),
+        "next_obs": _obs(keys[3], lead),
+    }
+
+
+@pytest.fixture(scope="module")
+def agent_and_curl() -> tuple[sac.SACState, curl.CurlState]:
+    cfg = dataclasses.replace(SAC_CONFIG, share_encoder=True)
+
+    @_jit
+    def init(key):
+        k1, k2 = jax.random.split(key)
+        agent = sac.init(k1, _obs(jax.random.key(0)), 6, cfg, curl.make_encoder(CURL_CONFIG))
+        return agent, curl.init(k2, agent, CURL_CONFIG)
+
+    return init(jax.random.key(10))
+
+
+def test_actor_gradient_does_not_reach_the_encoder(agent_and_curl):
+    agent, _ = agent_and_curl
+    batch = _batch(jax.random.key(11))
+    grads, _ = _jit(jax.grad(sac.actor_loss, has_aux=True))(
+        agent.actor_params, agent, batch, jax.random.key(12)
+    )
+    assert all(np.all(g == 0) for g in _leaves(grads["encoder"]))
+    assert any(np.any(g != 0) for g in _leaves({k: v for k, v in grads.items() if k != "encoder"}))
+    # The critic loss does train the encoder.
+    critic_grads, _ = _jit(jax.grad(sac.critic_loss, has_aux=True))(
+        agent.critic_params, agent, batch, jax.random.key(13)
+    )
+    assert any(np.any(g != 0) for g in _leaves(critic_grads["encoder"]))
+
+
+def test_curl_step_trains_encoder_and_w_and_keeps_the_actor_copy_in_sync(agent_and_curl):
+    agent, state = agent_and_curl
+    batch = _batch(jax.random.key(14), (2, B))
+    new_agent, new_state, metrics = _jit(curl.update)(agent, state, batch, jax.random.key(15))
+    assert int(new_agent.step) == 2 and int(new_state.step) == 2
+    assert all(np.isfinite(float(metrics[k])) for k in SAC_LOSS_KEYS + CURL_KEYS)
+    encoder = curl.query_params(new_agent)
+    assert not _trees_equal(encoder, curl.query_params(agent))
+    assert not np.array_equal(new_state.w, state.w)
+    # The actor reads the critic's latest encoder (after the contrastive step) and never its own.
+    assert _trees_equal(new_agent.actor_params["encoder"], new_agent.critic_params["encoder"])
+    assert not _trees_equal(new_state.key_params, state.key_params)
+
+
+def test_contrastive_step_alone_moves_key_encoder_by_tau(agent_and_curl):
+    agent, state = agent_and_curl
+    frames = _frames(jax.random.key(16))
+    query, key = (_crop(k, frames, None, 4) for k in jax.random.split(jax.random.key(17)))
+    new_agent, new_state, _ = _contrastive_step(agent, state, query, key)
+    online = curl.query_params(new_agent)
+    tau = CURL_CONFIG.key_tau
+    for o, t, n in zip(
+        _leaves(online), _leaves(state.key_params), _leaves(new_state.key_params), strict=True
+    ):
+        np.testing.assert_allclose(n - t, tau * (o - t), rtol=1e-5, atol=1e-7)
+    # Only the pixel part of the critic moved; its Q heads are the critic loss's alone.
+    assert _trees_equal(new_agent.critic_params["qs"], agent.critic_params["qs"])
+
+
+def test_contrastive_loss_falls_on_a_fixed_batch(agent_and_curl):
+    """Two +-2 px crops of the same smooth frames: InfoNCE drops well below chance, log(B)."""
+    agent, state = agent_and_curl
+    coarse = jax.random.uniform(jax.random.key(18), (B, 2, 4, 4, 3))
+    frames = (jax.image.resize(coarse, (B, 2, SIZE, SIZE, 3), "linear") * 255).astype(jnp.uint8)
+    step, crop = _contrastive_step, _crop
+    losses = []
+    for i in range(100):
+        k1, k2 = jax.random.split(jax.random.key(100 + i))
+        query, key = crop(k1, frames, None, 2), crop(k2, frames, None, 2)
+        agent, state, metrics = step(agent, state, query, key)
+        losses.append(float(metrics["train/curl_loss"]))
+    assert np.mean(losses[-10:]) < 0.6 * np.log(B) < np.mean(losses[:10]), losses[::10]
+
+
+# --- tiny training runs --------------------------------------------------------------------------
+
+
+class CountingJit:
+    """`jax.jit(fn, **kwargs)` counting its traces (the Python body runs only when traced)."""
+
+    def __init__(self, fn: Callable, **kwargs: Any):
+        self.traces = 0
+
+        def counted(*args):
+            self.traces += 1
+            return fn(*args)
+
+        self._jitted = jax.jit(counted, **kwargs)
+
+    def __call__(self, *args):
+        return self._jitted(*args)
+
+
+@dataclasses.dataclass
+class Compiled:
+    trainer: training.Trainer
+    init: Callable[[jax.Array], training.TrainState]
+    epoch: CountingJit
+
+
+def _compile(trainer: training.Trainer) -> Compiled:
+    return Compiled(
+        trainer=trainer,
+        init=_jit(trainer.init),
+        epoch=CountingJit(trainer.make_epoch(), donate_argnums=0, compiler_options=FAST_COMPILE),
+    )
+
+
+def _assert_finite(metrics: dict[str, Any], keys: tuple[str, ...]) -> None:
+    metrics = jax.device_get(metrics)
+    bad = [k for k, v in metrics.items() if not np.all(np.isfinite(v))]
+    assert not bad, f"{bad} not finite"
+    missing = [k for k in keys if k not in metrics]
+    assert not missing, f"no {missing} in {sorted(metrics)}"
+    assert metrics["train/updating"] > 0, "no update ran: the learn branch went untested"
+
+
+@pytest.fixture(scope="module")
+def curl_run() -> tuple[Compiled, training.TrainState, training.TrainState]:
+    """The compiled curl trainer, its fresh state and the state after two epochs."""
+    compiled = _compile(CURL_TRAINER)
+    fresh = compiled.init(jax.random.key(0))
+    state = jax.tree.map(jnp.copy, fresh)
+    for _ in range(2):
+        state, metrics = compiled.epoch(state)
+    _assert_finite(metrics, SAC_LOSS_KEYS + CURL_KEYS)
+    return compiled, fresh, state
+
+
+def test_curl_run_has_finite_losses_and_traces_once(curl_run):
+    compiled, fresh, state = curl_run
+    assert state.aux is not None and int(state.aux.step) == int(state.agent.step) > 0
+    assert state.buffer.data["obs"]["pixels"].dtype == jnp.uint8
+    assert "target" not in state.buffer.data["obs"]  # the ball position is never observed
+    assert _trees_equal(state.agent.actor_params["encoder"], state.agent.critic_params["encoder"])
+    assert not _trees_equal(state.aux.key_params, fresh.aux.key_params)
+    # A state from another init has the same types and shapes: no retrace.
+    compiled.epoch(compiled.init(jax.random.key(1)))
+    assert compiled.epoch.traces == 1
+
+
+def test_image_run_has_finite_losses():
+    compiled = _compile(IMAGE_TRAINER)
+    state = compiled.init(jax.random.key(2))
+    assert state.aux is None
+    assert "pixel_encoder" in state.agent.critic_params["encoder"]
+    state, metrics = compiled.epoch(state)
+    _assert_finite(metrics, SAC_LOSS_KEYS)
+    assert not any(k in metrics for k in CURL_KEYS)
+    assert int(state.agent.step) > 0
+    assert _trees_equal(state.agent.actor_params["encoder"], state.agent.critic_params["encoder"])
+
+
+def test_curl_checkpoint_restores_and_evaluates(curl_run, tmp_path):
+    compiled, _, state = curl_run
+    directory = checkpoint.checkpoint_dir(tmp_path)
+    config = {"train": dataclasses.asdict(CURL_TRAINER.config)}
+    with checkpoint.CheckpointSaver(directory) as saver:
+        saver.save(2, state, config)
+    abstract = checkpoint.abstract_state(jax.eval_shape(CURL_TRAINER.init, jax.random.key(0)))
+    restored, _, step = checkpoint.restore(directory, abstract)
+    assert step == 2
+    assert jax.tree.structure(restored) == jax.tree.structure(state)
+    assert _trees_equal(restored, state)
+
+    env = CURL_TRAINER.make_env()
+    evaluate = _jit(evaluation.make_evaluate(env, CURL_TRAINER.pipeline.obs_keys, 2))
+    key = jax.random.key(3)
+    out, expected = evaluate(restored.agent, key), evaluate(state.agent, key)
+    assert out["pixels"].shape == (ENV_CONFIG.episode_length, 2, 2, SIZE, SIZE, 3)
+    assert np.all(np.isfinite(np.asarray(out["final_distance"])))
+    np.testing.assert_array_equal(out["final_distance"], expected["final_distance"])
