@@ -1,0 +1,242 @@
+"""train.py in-process: flag validation, run-directory safety, eval's error paths, train -> eval.
+
+`train.main(argv)` returns 2 and prints `error: ...` to stderr on a user error (tyro itself exits
+with 2 on a flag it cannot parse). One tiny CLI run (2 envs, 2 episodes, a checkpoint per epoch)
+is shared by the eval tests. With the CPU preset's min_replay_size it never updates SAC: these
+tests are about the shell; tests/test_training.py covers learning.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import shutil
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _import_train():
+    if "train" in sys.modules:
+        return sys.modules["train"]
+    spec = importlib.util.spec_from_file_location("train", ROOT / "train.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["train"] = module  # tyro and dataclasses look the module up by name
+    spec.loader.exec_module(module)
+    return module
+
+
+train = _import_train()
+
+TINY = [
+    "--num-envs", "2",
+    "--episodes", "2",
+    "--steps-per-epoch", "50",
+    "--batch-size", "8",
+    "--updates-per-step", "1",
+    "--checkpoint-every", "1",
+]  # fmt: skip
+
+
+def cli(capsys, *argv: str) -> tuple[int, str, str]:
+    """`train.main(argv)`: its exit code, stdout and stderr."""
+    code = train.main([str(a) for a in argv])
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def assert_user_error(code: int, err: str, *words: str) -> None:
+    """Exit 2 with one `error:` line that names every word (flag names with - or _)."""
+    assert code == 2, err
+    assert err.startswith("error: "), err
+    assert "Traceback" not in err, err
+    text = err.replace("_", "-")
+    missing = [w for w in words if w.replace("_", "-") not in text]
+    assert not missing, f"{missing} not in {err!r}"
+
+
+@pytest.fixture(autouse=True)
+def _in_tmp_path(tmp_path, monkeypatch):
+    # A run without --logdir writes runs/<name> into the working directory: keep it in tmp_path.
+    monkeypatch.chdir(tmp_path)
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory) -> Path:
+    """A finished tiny CLI run: 2 epochs of 50 steps, checkpoints 1 and 2."""
+    logdir = tmp_path_factory.mktemp("cli") / "run"
+    code = train.main([*TINY, "--logdir", str(logdir)])
+    assert code == 0
+    return logdir
+
+
+def _broken_copy(run: Path, dest: Path) -> tuple[Path, Path]:
+    """A copy of `run` and the state folder of its latest checkpoint."""
+    shutil.copytree(run, dest)
+    steps = sorted(int(p.name) for p in (dest / "checkpoints").iterdir() if p.name.isdigit())
+    return dest, dest / "checkpoints" / str(steps[-1]) / "state"
+
+
+# --- train: bad flags ----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "flags, words",
+    [
+        (["--num-envs", "0"], ["num-envs", "0"]),
+        (["--episodes", "0"], ["episodes", "0"]),
+        (["--demos", "-1"], ["demos", "-1"]),
+        (["--demo-fraction", "1.5"], ["demo-fraction", "1.5"]),
+        (["--batch-size", "0"], ["--batch-size", "0"]),
+        (["--updates-per-step", "0"], ["--updates-per-step", "0"]),
+        (["--steps-per-epoch", "0"], ["steps-per-epoch", "0"]),
+        (["--checkpoint-every", "-1"], ["--checkpoint-every", "-1"]),
+        (["--keep-checkpoints", "0"], ["--keep-checkpoints", "0"]),
+    ],
+)
+def test_train_rejects_bad_values(capsys, tmp_path, flags, words):
+    logdir = tmp_path / "run"
+    code, _, err = cli(capsys, *flags, "--logdir", logdir)
+
+    assert_user_error(code, err, *words)
+    # Rejected before touching the disk: no run directory made for a command that never ran.
+    assert not logdir.exists()
+    assert not (tmp_path / "runs").exists()
+
+
+def test_bad_value_with_overwrite_keeps_the_old_run(capsys, tmp_path):
+    logdir = tmp_path / "run"
+    logdir.mkdir()
+    (logdir / "metrics.csv").write_text("step\n1\n")
+
+    code, _, err = cli(capsys, "--num-envs", "0", "--overwrite", "--logdir", logdir)
+
+    assert_user_error(code, err, "num-envs")
+    assert (logdir / "metrics.csv").read_text() == "step\n1\n"
+
+
+def test_train_rejects_unknown_pipeline(capsys):
+    with pytest.raises(SystemExit) as exc:
+        train.main(["--pipeline", "nope"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "nope" in err and "pipeline" in err
+
+
+# --- train: run directories ----------------------------------------------------------------------
+
+
+def test_resume_needs_logdir(capsys):
+    code, _, err = cli(capsys, "--resume")
+    assert_user_error(code, err, "--resume", "--logdir")
+
+
+def test_resume_from_a_run_without_checkpoints(capsys, tmp_path):
+    logdir = tmp_path / "empty"
+    logdir.mkdir()
+    code, _, err = cli(capsys, "--resume", "--logdir", logdir)
+    assert_user_error(code, err, "no checkpoint", str(logdir))
+
+
+def test_resume_and_overwrite_contradict(capsys, tmp_path):
+    code, _, err = cli(capsys, "--resume", "--overwrite", "--logdir", tmp_path)
+    assert_user_error(code, err, "overwrite", "resume")
+
+
+def test_fresh_run_refuses_an_earlier_run_dir(capsys, tmp_path):
+    logdir = tmp_path / "run"
+    logdir.mkdir()
+    (logdir / "metrics.csv").write_text("step\n1\n")
+
+    code, _, err = cli(capsys, *TINY, "--logdir", logdir)
+
+    assert_user_error(code, err, str(logdir), "metrics.csv", "overwrite", "resume")
+    assert (logdir / "metrics.csv").read_text() == "step\n1\n"
+
+
+# --- eval: bad input -----------------------------------------------------------------------------
+
+
+def test_eval_missing_checkpoint_dir(capsys, tmp_path):
+    missing = tmp_path / "nowhere"
+    code, _, err = cli(capsys, "eval", "--checkpoint", missing)
+    assert_user_error(code, err, str(missing), "does not exist")
+
+
+def test_eval_empty_checkpoint_dir(capsys, tmp_path):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    code, _, err = cli(capsys, "eval", "--checkpoint", empty)
+    assert_user_error(code, err, str(empty), "no checkpoint")
+
+
+def test_eval_rejects_zero_episodes(capsys, tmp_path):
+    code, _, err = cli(capsys, "eval", "--checkpoint", tmp_path, "--episodes", "0")
+    assert_user_error(code, err, "--episodes", "0")
+
+
+def test_eval_refuses_to_overwrite_a_video(capsys, tiny_run, tmp_path):
+    video = tmp_path / "reach.mp4"
+    video.write_bytes(b"keep me")
+
+    code, _, err = cli(capsys, "eval", "--checkpoint", tiny_run, "--video", video)
+
+    assert_user_error(code, err, str(video), "--overwrite")
+    assert video.read_bytes() == b"keep me"
+
+
+def test_eval_unknown_step(capsys, tiny_run):
+    code, _, err = cli(capsys, "eval", "--checkpoint", tiny_run, "--step", "7")
+    assert_user_error(code, err, "step 7", "[1, 2]")
+
+
+def _largest_file(state: Path) -> Path:
+    return max((p for p in state.rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)
+
+
+def _truncate(path: Path) -> None:
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+
+
+@pytest.mark.parametrize(
+    "corrupt",
+    [
+        pytest.param(lambda state: _truncate(_largest_file(state)), id="truncated-array-data"),
+        pytest.param(lambda state: _largest_file(state).unlink(), id="deleted-array-data"),
+        pytest.param(lambda state: _truncate(state / "_METADATA"), id="truncated-metadata"),
+        pytest.param(lambda state: (state / "manifest.ocdbt").unlink(), id="deleted-manifest"),
+    ],
+)
+def test_eval_corrupt_checkpoint(capsys, tiny_run, tmp_path, corrupt):
+    run, state = _broken_copy(tiny_run, tmp_path / "run")
+    corrupt(state)
+
+    code, out, err = cli(capsys, "eval", "--checkpoint", run, "--episodes", "2")
+
+    # Names the broken checkpoint and the way back: the previous one (step 1).
+    assert_user_error(code, err, "corrupt", str(state.parent), "step=1")
+    assert "success rate" not in out
+
+
+# --- train -> eval -------------------------------------------------------------------------------
+
+
+def test_tiny_run_writes_checkpoints_and_logs(tiny_run):
+    assert sorted(p.name for p in (tiny_run / "checkpoints").iterdir()) == ["1", "2"]
+    for name in ("config.json", "metrics.csv", "success.png"):
+        assert (tiny_run / name).stat().st_size > 0, name
+
+
+def test_eval_reports_success_and_writes_a_video(capsys, tiny_run, tmp_path):
+    video = tmp_path / "reach.mp4"
+
+    code, out, err = cli(
+        capsys, "eval", "--checkpoint", tiny_run, "--episodes", "2", "--video", video
+    )
+
+    assert code == 0, err
+    assert "(epoch 2): success rate" in out and "over 2 episodes" in out
+    data = video.read_bytes()
+    assert len(data) > 1000 and data[4:8] == b"ftyp"  # an MP4 container

@@ -1,0 +1,344 @@
+"""The jitted training epoch: one trace, exact checkpoint/resume, determinism, learning, demo modes.
+
+Compiling an epoch (MJX step + SAC update + replay, one `lax.scan`) is most of this file's cost on
+CPU, so two trainers are compiled once for the module and shared: `PLAIN` (no demos) and
+`SEPARATE` (demos in their own buffer); `PREFILL` only adds its `init`. All three share one env and
+one tiny SAC config. The easy target box sits 9-12 cm straight below the home tip (about
+(0.147, 0.112, 0.399)): uniform random joint velocities rarely bring the tip within 2.5 cm of the
+ball in a 30-step episode, while SAC with demos learns it in a few thousand updates.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mjx_reach import checkpoint, replay, sac, training
+from mjx_reach.env import EnvConfig
+
+# About halves the CPU compiles (as in tests/test_expert.py); every comparison below is between
+# runs of the same compiled functions, so the tests do not depend on it.
+FAST_COMPILE = {"xla_backend_optimization_level": 0}
+
+ENV_CONFIG = EnvConfig(
+    episode_length=30,
+    target_low=(0.127, 0.092, 0.28),
+    target_high=(0.167, 0.132, 0.31),
+)
+SAC_CONFIG = sac.SACConfig(
+    batch_size=16,
+    updates_per_step=2,
+    actor_hidden=(32, 32),
+    critic_hidden=(32, 32),
+    buffer_size=2000,
+    min_replay_size=40,
+    actor_lr=1e-3,
+    critic_lr=1e-3,
+)
+# 10 steps of 4 envs fill 40 slots, < 40 sampleable transitions: the first epoch from an empty
+# buffer acts uniformly at random and never updates; SAC starts updating in the second.
+PLAIN = training.Trainer(
+    training.TrainConfig(num_envs=4, steps_per_epoch=10), ENV_CONFIG, SAC_CONFIG
+)
+SEPARATE = dataclasses.replace(
+    PLAIN, config=dataclasses.replace(PLAIN.config, demos=16, demo_mode="separate")
+)
+PREFILL = dataclasses.replace(
+    PLAIN, config=dataclasses.replace(PLAIN.config, demos=16, demo_mode="prefill")
+)
+# What a checkpoint stores beside the state (JSON: tuples come back as lists).
+CONFIG_JSON = json.loads(json.dumps(dataclasses.asdict(PLAIN.config)))
+LOSS_KEYS = ("train/critic_loss", "train/actor_loss", "train/alpha_loss")
+
+
+class CountingJit:
+    """`jax.jit(fn, **jit_kwargs)` that counts its traces: the Python body runs only on a trace."""
+
+    def __init__(self, fn: Callable, **jit_kwargs: Any):
+        self.traces = 0
+
+        def counted(*args):
+            self.traces += 1
+            return fn(*args)
+
+        self._jitted = jax.jit(counted, **jit_kwargs)
+
+    def __call__(self, *args):
+        return self._jitted(*args)
+
+
+@dataclasses.dataclass
+class Compiled:
+    """A trainer's `init` and `epoch`, jitted as `train.py` does (the state donated)."""
+
+    init: Callable[[jax.Array], training.TrainState]
+    epoch: CountingJit
+
+    def run(self, state: training.TrainState, epochs: int):
+        """`epochs` epochs from `state` (donated); the final state and each epoch's metrics."""
+        history = []
+        for _ in range(epochs):
+            state, metrics = self.epoch(state)
+            history.append(metrics)
+        return state, jax.device_get(history)
+
+
+def _compile(trainer: training.Trainer) -> Compiled:
+    init = jax.jit(trainer.init, compiler_options=FAST_COMPILE)
+
+    def committed_init(key: jax.Array) -> training.TrainState:
+        # Committed to the device, as restored arrays are: jit compiles a committed and an
+        # uncommitted argument separately (one trace, two compiles). train.py never mixes them.
+        return jax.device_put(init(key), jax.devices()[0])
+
+    return Compiled(
+        init=committed_init,
+        epoch=CountingJit(trainer.make_epoch(), donate_argnums=0, compiler_options=FAST_COMPILE),
+    )
+
+
+@pytest.fixture(scope="module")
+def plain() -> Compiled:
+    return _compile(PLAIN)
+
+
+@pytest.fixture(scope="module")
+def separate() -> Compiled:
+    return _compile(SEPARATE)
+
+
+_select_action = jax.jit(sac.select_action, static_argnames="deterministic")
+
+
+def _leaves(tree: Any) -> dict[str, np.ndarray]:
+    """Every leaf by its path, as a host array; typed PRNG keys as their raw key data."""
+    out = {}
+    for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
+        if jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key):
+            leaf = jax.random.key_data(leaf)
+        out[jax.tree_util.keystr(path)] = np.asarray(leaf)
+    return out
+
+
+def _bitwise_equal(a: np.ndarray, b: np.ndarray) -> bool:
+    return a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
+
+
+def assert_trees_equal(actual: Any, expected: Any) -> None:
+    """Same pytree structure (static fields included) and bitwise-equal leaves."""
+    assert jax.tree.structure(actual) == jax.tree.structure(expected)
+    a, b = _leaves(actual), _leaves(expected)
+    differ = [k for k in b if not _bitwise_equal(a[k], b[k])]
+    assert not differ, f"{len(differ)} of {len(b)} leaves differ: {differ[:10]}"
+
+
+def _differs(a: Any, b: Any) -> bool:
+    la, lb = _leaves(a), _leaves(b)
+    return any(not _bitwise_equal(la[k], lb[k]) for k in lb)
+
+
+def _agent_obs(state: training.TrainState) -> dict[str, jax.Array]:
+    return {k: state.env.obs[k] for k in PLAIN.pipeline.obs_keys}
+
+
+def _assert_finite_losses(history: list[dict[str, np.ndarray]]) -> None:
+    for i, metrics in enumerate(history):
+        bad = [k for k, v in metrics.items() if not np.all(np.isfinite(v))]
+        assert not bad, f"epoch {i}: {bad} not finite"
+    assert all(k in history[-1] for k in LOSS_KEYS)
+
+
+# --- compile once --------------------------------------------------------------------------------
+
+
+def test_epoch_is_traced_once(plain):
+    state = plain.init(jax.random.key(0))
+    keys = None
+    for _ in range(3):
+        old = state
+        state, metrics = plain.epoch(state)
+        # Donated as in train.py: the old state's buffers are gone, only the rebinding is live.
+        assert old.buffer.data["action"].is_deleted()
+        assert keys is None or set(metrics) == keys
+        keys = set(metrics)
+        assert all(np.shape(v) == () for v in metrics.values())
+    assert int(state.agent.step) > 0, "SAC never updated: the learn branch went untested"
+    # A state from another init (another seed) has the same types and shapes: no retrace either.
+    plain.epoch(plain.init(jax.random.key(1)))
+    assert plain.epoch.traces == 1
+
+
+# --- checkpoints and resume ----------------------------------------------------------------------
+
+
+def _save(directory, step: int, state: training.TrainState) -> None:
+    with checkpoint.CheckpointSaver(directory) as saver:
+        saver.save(step, state, CONFIG_JSON)
+
+
+def _restore(directory, trainer: training.Trainer):
+    # As train.py does: the target is the abstract state of a fresh init, never a live state.
+    abstract = checkpoint.abstract_state(jax.eval_shape(trainer.init, jax.random.key(0)))
+    return checkpoint.restore(directory, abstract)
+
+
+def test_checkpoint_round_trip_gives_identical_actions(plain, tmp_path):
+    state, _ = plain.run(plain.init(jax.random.key(1)), epochs=3)
+    assert int(state.agent.step) > 0  # trained params and Adam moments, not the init's
+    directory = checkpoint.checkpoint_dir(tmp_path)
+    _save(directory, 3, state)
+
+    restored, config, step = _restore(directory, PLAIN)
+
+    assert (step, config) == (3, CONFIG_JSON)
+    assert_trees_equal(restored, state)
+    obs, key = _agent_obs(state), jax.random.key(7)
+    actions = {}
+    for deterministic in (True, False):
+        expected = _select_action(state.agent, obs, key, deterministic=deterministic)
+        got = _select_action(restored.agent, obs, key, deterministic=deterministic)
+        assert _bitwise_equal(np.asarray(got), np.asarray(expected)), deterministic
+        actions[deterministic] = np.asarray(got)
+    # The stochastic check means something only if the sample is not the mean.
+    assert not np.allclose(actions[True], actions[False])
+
+
+def test_resume_equals_uninterrupted_run(plain, tmp_path):
+    n = 3
+    key = jax.random.key(2)
+    straight, _ = plain.run(plain.init(key), epochs=2 * n)
+    # What the comparison covers: SAC updates on both sides of the break, finished episodes.
+    assert int(straight.agent.step) > 0
+    assert int(straight.stats.finished) > 0
+
+    first, _ = plain.run(plain.init(key), epochs=n)
+    directory = checkpoint.checkpoint_dir(tmp_path)
+    _save(directory, n, first)
+    del first
+    restored, _, _ = _restore(directory, PLAIN)
+    traces = plain.epoch.traces
+    resumed, _ = plain.run(restored, epochs=n)
+
+    assert plain.epoch.traces == traces, "a restored state retraced the epoch"
+    assert_trees_equal(resumed.agent, straight.agent)
+    assert_trees_equal(resumed.buffer, straight.buffer)
+    assert_trees_equal(resumed.key, straight.key)
+    assert_trees_equal(resumed, straight)  # env states, episode stats and step count too
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="checkpoint._fill_empty makes the zero-size leaves (MJX Data's act, ...) with a plain "
+    "jnp.zeros, not committed to the target's device: a resumed run then compiles its epoch "
+    "twice, for the restored state and again for the epoch's own (committed) output",
+)
+def test_restored_state_is_committed_to_its_device(plain, tmp_path):
+    state, _ = plain.run(plain.init(jax.random.key(8)), epochs=1)
+    directory = checkpoint.checkpoint_dir(tmp_path)
+    _save(directory, 1, state)
+
+    restored, _, _ = _restore(directory, PLAIN)
+
+    flat = jax.tree_util.tree_flatten_with_path(restored)[0]
+    loose = [jax.tree_util.keystr(path) for path, leaf in flat if not leaf.committed]
+    assert not loose, f"{len(loose)} of {len(flat)} leaves not committed: {loose[:5]}"
+
+
+# --- determinism ---------------------------------------------------------------------------------
+
+
+def test_same_seed_same_state_other_seed_differs(plain):
+    # train.py seeds a run with jax.random.key(cfg.seed).
+    a, _ = plain.run(plain.init(jax.random.key(3)), epochs=3)
+    b, _ = plain.run(plain.init(jax.random.key(3)), epochs=3)
+    c, _ = plain.run(plain.init(jax.random.key(4)), epochs=3)
+
+    assert_trees_equal(a, b)
+    parts = {
+        "actor params": lambda s: s.agent.actor_params,
+        "critic params": lambda s: s.agent.critic_params,
+        "replay buffer": lambda s: s.buffer.data,
+        "ball positions": lambda s: s.env.info["target_pos"],
+        "PRNG key": lambda s: s.key,
+    }
+    same = [name for name, part in parts.items() if not _differs(part(a), part(c))]
+    assert not same, f"seeds 3 and 4 give the same {same}"
+
+
+# --- learning ------------------------------------------------------------------------------------
+
+
+def _success_counts(state: training.TrainState) -> np.ndarray:
+    return np.array([int(state.stats.successes), int(state.stats.finished)])
+
+
+def test_tiny_run_learns_to_reach_beyond_random(separate):
+    # Random baseline, same env and episode bookkeeping: with the main buffer emptied before each
+    # epoch, it never holds min_replay_size transitions, so every action is uniform random.
+    state = separate.init(jax.random.key(100))
+    for _ in range(100):
+        state = state.replace(buffer=jax.tree.map(jnp.zeros_like, state.buffer))
+        state, metrics = separate.epoch(state)
+        assert float(metrics["train/updating"]) == 0.0
+    random_successes, random_episodes = _success_counts(state)
+    random_rate = random_successes / random_episodes
+
+    state, history = separate.run(separate.init(jax.random.key(0)), epochs=200)
+    before = _success_counts(state)
+    state, late = separate.run(state, epochs=100)
+    successes, episodes = _success_counts(state) - before
+    trained_rate = successes / episodes  # exploring policy, still updating: a lower bound
+
+    _assert_finite_losses(history + late)
+    assert late[-1]["train/updating"] == 1.0
+    print(f"success: random {random_rate:.1%} of {random_episodes}, trained {trained_rate:.1%}")
+    assert random_episodes >= 100 and episodes >= 100
+    assert random_rate < 0.15, "the target box is too easy to tell learning from luck"
+    assert trained_rate > random_rate + 0.25
+    assert trained_rate > 0.4
+
+
+# --- demo modes ----------------------------------------------------------------------------------
+
+
+def test_separate_demo_mode_trains_and_keeps_demos_apart(separate):
+    state = separate.init(jax.random.key(5))
+    assert state.demo_buffer is not None
+    demos = jax.device_get(state.demo_buffer)
+    assert int(replay.num_valid(state.demo_buffer)) > 0
+    assert int(replay.num_valid(state.buffer)) == 0  # demos are not in the main buffer
+
+    state, history = separate.run(state, epochs=3)
+
+    _assert_finite_losses(history)
+    assert history[0]["train/updating"] == 0.0 and history[-1]["train/updating"] == 1.0
+    assert int(state.agent.step) > 0
+    assert_trees_equal(state.demo_buffer, demos)  # sampled, never written by collection
+
+
+def test_prefill_writes_the_demos_into_the_main_buffer(separate):
+    prefill_init = jax.jit(PREFILL.init, compiler_options=FAST_COMPILE)
+    key = jax.random.key(6)
+    prefilled = prefill_init(key)
+    reference = separate.init(key)  # same key: the same demo rollout, in its own buffer
+
+    assert prefilled.demo_buffer is None
+    slots = reference.demo_buffer.max_steps
+    assert slots == math.ceil(16 / 4) * ENV_CONFIG.episode_length
+    assert int(prefilled.buffer.size) == int(prefilled.buffer.ptr) == slots
+    # The main buffer's first slots are the demo rollout, slot for slot.
+    head = jax.tree.map(lambda x: x[:slots], prefilled.buffer.data)
+    assert_trees_equal(head, reference.demo_buffer.data)
+    valid = int(replay.num_valid(prefilled.buffer))
+    assert 0 < valid <= PREFILL.config.demo_envs * (ENV_CONFIG.episode_length - 1)
+    assert float(jnp.sum(prefilled.buffer.data["terminal"])) > 0  # the expert's successes
+    # Enough to start SAC updates on the first step.
+    assert valid >= SAC_CONFIG.min_replay_size
