@@ -129,7 +129,10 @@ def build_configs(args: TrainArgs) -> tuple[training.TrainConfig, EnvConfig, sac
         demo_fraction=args.demo_fraction,
         seed=args.seed,
     )
-    return train_config, EnvConfig(reward=args.reward), sac_config
+    env_config = EnvConfig(reward=args.reward)
+    if args.pipeline == "curl":
+        args.curl.check_frames(env_config.image_size)
+    return train_config, env_config, sac_config
 
 
 def cpu_or_gpu_default() -> sac.SACConfig:
