@@ -472,7 +472,13 @@ def _fill_empty(target: T, restored: Any) -> T:
     """`restored` (from a `_drop_empty` target) with the zero-size leaves of `target` put back."""
     leaves, treedef = jax.tree.flatten(target)
     kept = iter(jax.tree.leaves(restored))
-    filled = [jnp.zeros(x.shape, x.dtype) if _is_empty(x) else next(kept) for x in leaves]
+    # On the target's device, like the restored leaves: a mix would make jit compile twice.
+    filled = [
+        jnp.zeros(x.shape, x.dtype, device=getattr(x, "sharding", None))
+        if _is_empty(x)
+        else next(kept)
+        for x in leaves
+    ]
     return jax.tree.unflatten(treedef, filled)
 
 

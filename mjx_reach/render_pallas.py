@@ -59,7 +59,9 @@ from mjx_reach.render import (
     Scene,
 )
 
-DEFAULT_TILE = (16, 16)  # (rows, cols) per program; powers of two (Triton block shapes)
+# (rows, cols) per program, powers of two (Triton block shapes), and warps per program: the best
+# of a sweep on one H100 at 8192 envs (bench/render_only.py, docs/PERFORMANCE.md).
+DEFAULT_TILE = (8, 16)
 DEFAULT_NUM_WARPS = 2
 KEY_MISS = 2**31 - 1  # int32 key of a pixel that hits nothing (the uint32 key 0xFFFFFFFF)
 _SIGN = -(2**31)  # key_int32 = key_uint32 ^ 2**31 keeps the order under a signed min

@@ -83,7 +83,12 @@ def _assert_agrees(got: render.Frames, ref: render.Frames) -> None:
     assert got.depth.dtype == np.float32 and got.seg.dtype == np.int32
     same = got.seg == ref.seg
     assert np.mean(same) >= 0.999, np.mean(same)
-    np.testing.assert_allclose(got.depth[same], ref.depth[same], rtol=1e-4)
+    # Bitwise equal on the CPU (Pallas interpreter); on a GPU, Triton and XLA contract and order
+    # float ops differently: one H100 run gave a worst relative depth error of 3.8e-3, at a
+    # grazing-angle pixel, with 99.9991% of seg equal.
+    rel = np.abs(got.depth[same] - ref.depth[same]) / np.abs(ref.depth[same])
+    assert np.mean(rel <= 1e-4) >= 0.999, np.mean(rel <= 1e-4)
+    assert rel.max() <= 1e-2, rel.max()
     assert np.mean(np.all(got.rgb == ref.rgb, axis=-1)) >= 0.999
 
 

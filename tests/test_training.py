@@ -234,12 +234,6 @@ def test_resume_equals_uninterrupted_run(plain, tmp_path):
     assert_trees_equal(resumed, straight)  # env states, episode stats and step count too
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="checkpoint._fill_empty makes the zero-size leaves (MJX Data's act, ...) with a plain "
-    "jnp.zeros, not committed to the target's device: a resumed run then compiles its epoch "
-    "twice, for the restored state and again for the epoch's own (committed) output",
-)
 def test_restored_state_is_committed_to_its_device(plain, tmp_path):
     state, _ = plain.run(plain.init(jax.random.key(8)), epochs=1)
     directory = checkpoint.checkpoint_dir(tmp_path)
