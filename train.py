@@ -28,8 +28,10 @@ from tqdm import tqdm
 
 from mjx_reach import checkpoint, curl, evaluation, logs, sac, training
 from mjx_reach.env import EnvConfig, ReachEnv
+from mjx_reach.pipelines import get_pipeline
 
 CONFIG_VERSION = 1
+PIXEL_BUFFER_SIZE = 100_000  # default replay capacity of the pixel pipelines
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,10 +65,13 @@ class TrainArgs:
     updates_per_step: int | None = None
     """Override the preset's gradient updates per env step."""
     buffer_size: int | None = None
-    """Override the preset's replay capacity (transitions); pixel runs store 24.6 kB a frame, so
-    1e5 (the paper's) is 2.5 GB on the device and in every checkpoint."""
+    """Override the preset's replay capacity (transitions). Pixel runs store 24.6 kB a frame and
+    default to 1e5 (the paper's): 2.5 GB on the device and in every checkpoint."""
     curl: curl.CurlConfig = curl.CurlConfig()
     """CURL encoder, crop and contrastive step (curl pipeline only)."""
+    render_backend: Literal["auto", "jax", "pallas", "warp"] = "auto"
+    """Camera renderer of the pixel pipelines: auto = the fused Pallas kernel on a GPU, the JAX
+    ray caster elsewhere (same images)."""
     steps_per_epoch: int = 100
     """Env steps per jitted epoch (between logs and checkpoints)."""
     logdir: Path | None = None
@@ -114,6 +119,9 @@ def build_configs(args: TrainArgs) -> tuple[training.TrainConfig, EnvConfig, sac
     for name, value in overrides.items():
         if value < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
+    if args.buffer_size is None and get_pipeline(args.pipeline).render:
+        # A 64x64 two-camera frame is 24.6 kB: the paper's 1e5 transitions are 2.5 GB.
+        overrides["buffer_size"] = min(sac_config.buffer_size, PIXEL_BUFFER_SIZE)
     sac_config = dataclasses.replace(sac_config, **overrides)
     if args.checkpoint_every < 0:
         raise ValueError(f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
@@ -129,10 +137,19 @@ def build_configs(args: TrainArgs) -> tuple[training.TrainConfig, EnvConfig, sac
         demo_fraction=args.demo_fraction,
         seed=args.seed,
     )
-    env_config = EnvConfig(reward=args.reward)
+    env_config = EnvConfig(reward=args.reward, render_backend=resolve_backend(args.render_backend))
     if args.pipeline == "curl":
         args.curl.check_frames(env_config.image_size)
     return train_config, env_config, sac_config
+
+
+def resolve_backend(name: str) -> str:
+    """`auto`: the Pallas (Triton) kernel on a GPU, else the JAX caster; both draw the same."""
+    if name == "auto":
+        return "pallas" if jax.default_backend() == "gpu" else "jax"
+    if name == "pallas" and jax.default_backend() != "gpu":
+        raise ValueError("--render-backend pallas needs a GPU (it is a Triton kernel); use jax")
+    return name
 
 
 def cpu_or_gpu_default() -> sac.SACConfig:
@@ -293,6 +310,10 @@ def evaluate(args: EvalArgs) -> None:
     if (ckpt_dir / checkpoint.CHECKPOINT_SUBDIR).is_dir():
         ckpt_dir = ckpt_dir / checkpoint.CHECKPOINT_SUBDIR
     trainer = trainer_from_json(checkpoint.load_config(ckpt_dir, args.step))
+    if trainer.env_config.render_backend == "pallas" and jax.default_backend() != "gpu":
+        # Trained on a GPU: the JAX caster draws the same frames here.
+        env_config = dataclasses.replace(trainer.env_config, render_backend="jax")
+        trainer = dataclasses.replace(trainer, env_config=env_config)
     abstract = checkpoint.abstract_state(jax.eval_shape(trainer.init, jax.random.key(0)))
     state, _, step = checkpoint.restore(ckpt_dir, abstract, args.step)
     agent, keys = state.agent, trainer.pipeline.obs_keys
@@ -311,7 +332,8 @@ def evaluate(args: EvalArgs) -> None:
     )
     if args.video is not None:
         video_env = ReachEnv(dataclasses.replace(env.config, render=True))
-        frames = jax.jit(evaluation.make_evaluate(video_env, keys, 1))(agent, key)["pixels"]
+        record = evaluation.make_evaluate(video_env, keys, 1, record_frames=True)
+        frames = jax.jit(record)(agent, key)["pixels"]
         path = logs.write_video(np.asarray(frames[:, 0]), args.video)
         print(f"wrote {path}: front | wrist cameras of one episode")
 

@@ -20,13 +20,16 @@ class EvalResult:
 
 
 def make_evaluate(
-    env: ReachEnv, obs_keys: tuple[str, ...], num_envs: int
+    env: ReachEnv, obs_keys: tuple[str, ...], num_envs: int, record_frames: bool = False
 ) -> Callable[[sac.SACState, jax.Array], dict[str, jax.Array]]:
     """`evaluate(agent, key)`: one episode in each of `num_envs` envs with tanh(mean) actions.
 
     Returns per env: `reached` (within eps at some step), `final_distance` (m, at the episode's
-    last state) and, when the env renders, `pixels` (T, num_envs, 2, H, W, 3) of the episode.
+    last state) and, with `record_frames` (the env must render), `pixels`
+    (T, num_envs, 2, H, W, 3) of the episode.
     """
+    if record_frames and not env.config.render:
+        raise ValueError("record_frames needs an env that renders (EnvConfig(render=True))")
     vec = VecReachEnv(env, num_envs)
     length = env.config.episode_length
 
@@ -41,7 +44,7 @@ def make_evaluate(
             reached = jnp.where(live, jnp.maximum(reached, nxt.metrics["reached"]), reached)
             distance = jnp.where(live, nxt.metrics["distance"], distance)
             ended = ended | (nxt.done > 0)
-            frames = state.obs.get("pixels")
+            frames = state.obs["pixels"] if record_frames else None
             return (nxt, ended, reached, distance), frames
 
         state = vec.reset(key)
@@ -49,7 +52,7 @@ def make_evaluate(
         init = (state, jnp.zeros((num_envs,), bool), zeros, state.metrics["distance"])
         (_, _, reached, distance), frames = jax.lax.scan(step, init, None, length=length)
         out = {"reached": reached, "final_distance": distance}
-        if frames is not None:
+        if record_frames:
             out["pixels"] = frames
         return out
 
