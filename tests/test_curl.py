@@ -382,7 +382,8 @@ def test_curl_checkpoint_restores_and_evaluates(curl_run, tmp_path):
     assert _trees_equal(restored, state)
 
     env = CURL_TRAINER.make_env()
-    evaluate = _jit(evaluation.make_evaluate(env, CURL_TRAINER.pipeline.obs_keys, 2))
+    keys = CURL_TRAINER.pipeline.obs_keys
+    evaluate = _jit(evaluation.make_evaluate(env, keys, 2, record_frames=True))
     key = jax.random.key(3)
     out, expected = evaluate(restored.agent, key), evaluate(state.agent, key)
     assert out["pixels"].shape == (ENV_CONFIG.episode_length, 2, 2, SIZE, SIZE, 3)
