@@ -24,10 +24,9 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
 
 from mjx_reach import render, render_pallas
-from mjx_reach.env import CAMERAS
+from mjx_reach.env import CAMERAS, make_pose_sampler
 
 BALL_LOW, BALL_HIGH = (0.15, -0.25, 0.05), (0.4, 0.25, 0.35)
 
@@ -35,25 +34,8 @@ BALL_LOW, BALL_HIGH = (0.15, -0.25, 0.05), (0.4, 0.25, 0.35)
 def make_poses(m: mujoco.MjModel, num_envs: int, sets: int, seed: int = 0):
     """(template Data (B, ...), poses): poses are geom_xpos, geom_xmat, cam_xpos, cam_xmat,
     each (S, B, ...) for S = `sets` batches of random states."""
-    mx = mjx.put_model(m)
-    mocap = m.body_mocapid[m.body("target").id]
-
-    @jax.jit
-    def make(key):
-        k_q, k_ball = jax.random.split(key)
-        qpos = jax.random.uniform(k_q, (num_envs, m.nq), minval=-np.pi, maxval=np.pi)
-        ball = jax.random.uniform(
-            k_ball, (num_envs, 3), minval=jnp.array(BALL_LOW), maxval=jnp.array(BALL_HIGH)
-        )
-
-        def one(q, b):
-            d = mjx.make_data(mx)
-            d = d.replace(qpos=q, mocap_pos=d.mocap_pos.at[mocap].set(b))
-            return mjx.camlight(mx, mjx.kinematics(mx, d))
-
-        return jax.vmap(one)(qpos, ball)
-
-    datas = [make(jax.random.key(seed + i)) for i in range(sets)]
+    sample = make_pose_sampler(m, BALL_LOW, BALL_HIGH)
+    datas = [sample(jax.random.key(seed + i), num_envs) for i in range(sets)]
     poses = tuple(
         jnp.stack([getattr(d, f) for d in datas])
         for f in ("geom_xpos", "geom_xmat", "cam_xpos", "cam_xmat")

@@ -15,6 +15,7 @@ every episode is seen once and no frame is rendered twice.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from importlib import resources
 from typing import Any, Literal
 
@@ -291,6 +292,39 @@ class ReachEnv:
         low = (self._joint_low - qpos) / self._control_dt
         high = (self._joint_high - qpos) / self._control_dt
         return jnp.clip(velocity, jnp.minimum(low, 0.0), jnp.maximum(high, 0.0))
+
+
+def make_pose_sampler(
+    mj_model: mujoco.MjModel,
+    ball_low: tuple[float, float, float],
+    ball_high: tuple[float, float, float],
+    joint_limit: float = np.pi,
+) -> Callable[[jax.Array, int], mjx.Data]:
+    """Jitted `(key, n) -> mjx.Data` of n random scenes for renderer and detector checks.
+
+    Every joint uniform in [-joint_limit, joint_limit], the ball (mocap body `target`) uniform in
+    the box; positions and cameras computed (`kinematics` + `camlight`), no physics step.
+    """
+    mx = mjx.put_model(mj_model)
+    mocap = mj_model.body_mocapid[mj_model.body("target").id]
+
+    def sample(key: jax.Array, n: int) -> mjx.Data:
+        joint_key, ball_key = jax.random.split(key)
+        qpos = jax.random.uniform(
+            joint_key, (n, mj_model.nq), minval=-joint_limit, maxval=joint_limit
+        )
+        ball = jax.random.uniform(
+            ball_key, (n, 3), minval=jnp.asarray(ball_low), maxval=jnp.asarray(ball_high)
+        )
+
+        def one(q: jax.Array, b: jax.Array) -> mjx.Data:
+            d = mjx.make_data(mx)
+            d = d.replace(qpos=q, mocap_pos=d.mocap_pos.at[mocap].set(b))
+            return mjx.camlight(mx, mjx.kinematics(mx, d))
+
+        return jax.vmap(one)(qpos, ball)
+
+    return jax.jit(sample, static_argnums=1)
 
 
 def _pixels_of(obs: dict[str, jax.Array]) -> dict[str, jax.Array]:

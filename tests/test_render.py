@@ -16,13 +16,13 @@ os.environ.setdefault("MUJOCO_GL", "osmesa")  # headless MuJoCo renderer; read w
 from importlib.resources import files  # noqa: E402
 
 import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 from mujoco import mjx  # noqa: E402
 
 from mjx_reach import render  # noqa: E402
+from mjx_reach.env import make_pose_sampler  # noqa: E402
 
 SIZE = 64  # the env's image size; the ball spans ~10-40 pixels of the front camera
 N_STATES = 20
@@ -101,25 +101,8 @@ def mj_model() -> mujoco.MjModel:
 @pytest.fixture(scope="module")
 def make_states(mj_model):
     """Jitted `key -> mjx.Data` of N_STATES random poses (joints in [-pi, pi], ball in a box)."""
-    mx = mjx.put_model(mj_model)
-    mocap = mj_model.body_mocapid[mj_model.body("target").id]
-
-    @jax.jit
-    def make(key):
-        k_q, k_ball = jax.random.split(key)
-        qpos = jax.random.uniform(k_q, (N_STATES, mj_model.nq), minval=-jnp.pi, maxval=jnp.pi)
-        ball = jax.random.uniform(
-            k_ball, (N_STATES, 3), minval=jnp.array(BALL_LOW), maxval=jnp.array(BALL_HIGH)
-        )
-
-        def one(q, b):
-            d = mjx.make_data(mx)
-            d = d.replace(qpos=q, mocap_pos=d.mocap_pos.at[mocap].set(b))
-            return mjx.camlight(mx, mjx.kinematics(mx, d))
-
-        return jax.vmap(one)(qpos, ball)
-
-    return make
+    sample = make_pose_sampler(mj_model, BALL_LOW, BALL_HIGH)
+    return lambda key: sample(key, N_STATES)
 
 
 @pytest.fixture(scope="module")

@@ -14,6 +14,7 @@ import pytest
 from mujoco import mjx
 
 from mjx_reach import render, render_pallas
+from mjx_reach.env import make_pose_sampler
 
 SIZE = 32  # tiles of 16 x 16: 4 per camera
 N_STATES = 8
@@ -28,24 +29,7 @@ def mj_model() -> mujoco.MjModel:
 @pytest.fixture(scope="module")
 def make_states(mj_model):
     """Jitted `(key, n) -> mjx.Data` of n random poses (joints in [-pi, pi], ball in a box)."""
-    mx = mjx.put_model(mj_model)
-    mocap = mj_model.body_mocapid[mj_model.body("target").id]
-
-    def make(key, n):
-        k_q, k_ball = jax.random.split(key)
-        qpos = jax.random.uniform(k_q, (n, mj_model.nq), minval=-jnp.pi, maxval=jnp.pi)
-        ball = jax.random.uniform(
-            k_ball, (n, 3), minval=jnp.array(BALL_LOW), maxval=jnp.array(BALL_HIGH)
-        )
-
-        def one(q, b):
-            d = mjx.make_data(mx)
-            d = d.replace(qpos=q, mocap_pos=d.mocap_pos.at[mocap].set(b))
-            return mjx.camlight(mx, mjx.kinematics(mx, d))
-
-        return jax.vmap(one)(qpos, ball)
-
-    return jax.jit(make, static_argnums=1)
+    return make_pose_sampler(mj_model, BALL_LOW, BALL_HIGH)
 
 
 @pytest.fixture(scope="module")
