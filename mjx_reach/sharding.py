@@ -1,0 +1,142 @@
+"""Data-parallel layout of a `TrainState` over several devices: one mesh axis, `envs`.
+
+The envs are split across devices; the learner is replicated. With the layout fixed on the
+state (`shard_train_state`) and on the jitted epoch's inputs and outputs
+(`train_state_shardings`), XLA's SPMD partitioner turns the single-device epoch into a
+data-parallel one without any change to `training.py`:
+
+- env states (every leaf `(E, ...)`, per-env reset keys included) are split along axis 0, so each
+  device steps `E / num_devices` envs;
+- replay (and demo) buffer `data` leaves `(T, E, ...)` are split along axis 1, so each device
+  writes only its envs' columns and holds `1 / num_devices` of the frames;
+- params, optimiser states, CURL's state, episode statistics, the global PRNG key, the buffer's
+  `ptr`/`size` and the step counter are replicated.
+
+The `(G, B)` SAC batch is a gather from the split buffer (the partitioner inserts the
+collective); the loss means over it, so gradients are reduced across devices and every device
+applies the same update: the replicated params stay identical. With
+`jax_threefry_partitionable` (the default) random bits do not depend on the layout, so a run on
+N devices matches one on a single device up to float reduction order.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any, TypeVar
+
+import jax
+import numpy as np
+from jax.sharding import AxisType, Mesh, NamedSharding, PartitionSpec
+
+from mjx_reach import replay
+from mjx_reach.training import TrainState
+
+ENV_AXIS = "envs"
+T = TypeVar("T")
+
+
+def make_mesh(num_devices: int | None = None, devices: Sequence[jax.Device] | None = None) -> Mesh:
+    """A 1-D mesh with axis `envs` over the first `num_devices` devices (default: all).
+
+    Args:
+        num_devices: how many devices to use; None for all of `devices`.
+        devices: the devices to pick from; default `jax.devices()` (all processes' devices in a
+            multi-host run).
+
+    Raises:
+        ValueError: `num_devices` is < 1 or more than there are, or, in a multi-host run, not
+            all of them (every process must take part in the same program).
+    """
+    devices = list(jax.devices() if devices is None else devices)
+    n = len(devices) if num_devices is None else num_devices
+    if not 1 <= n <= len(devices):
+        raise ValueError(
+            f"asked for {n} devices, but {len(devices)} are visible "
+            f"({devices[0].platform}). Fix: pass --devices between 1 and {len(devices)}."
+        )
+    if jax.process_count() > 1 and n != len(devices):
+        raise ValueError(
+            f"a multi-host run ({jax.process_count()} processes) must use all {len(devices)} "
+            f"devices, got --devices {n}. Fix: leave --devices out."
+        )
+    return jax.make_mesh((n,), (ENV_AXIS,), axis_types=(AxisType.Auto,), devices=devices[:n])
+
+
+def check_divisible(num_envs: int, num_devices: int) -> None:
+    """Raise a ValueError naming both numbers unless the envs split evenly over the devices."""
+    if num_envs % num_devices:
+        up = -(-num_envs // num_devices) * num_devices
+        raise ValueError(
+            f"num_envs {num_envs} is not divisible by the {num_devices} devices: every device "
+            f"steps the same number of envs. Fix: pass --num-envs {up} (a multiple of "
+            f"{num_devices}), or --devices a divisor of {num_envs}."
+        )
+
+
+def replicated(mesh: Mesh) -> NamedSharding:
+    """Every device holds the whole array (params, scalars, metrics)."""
+    return NamedSharding(mesh, PartitionSpec())
+
+
+def train_state_shardings(state: TrainState, mesh: Mesh, num_envs: int) -> TrainState:
+    """The layout of `state` on `mesh`: a `TrainState` pytree of `NamedSharding` leaves.
+
+    For `jax.jit(..., in_shardings=(s,), out_shardings=(s, replicated(mesh)))` of the epoch,
+    `out_shardings=s` of `Trainer.init`, `device_put` and checkpoint restore targets.
+
+    Args:
+        state: a live state or an abstract one (`jax.eval_shape(trainer.init, key)`).
+        mesh: from `make_mesh`, with axis `envs`.
+        num_envs: the run's env count (`TrainConfig.num_envs`): every env-state leaf has it as
+            axis 0, every buffer `data` leaf as axis 1.
+
+    Raises:
+        ValueError: `num_envs` does not split over the mesh's devices, or a leaf that should be
+            per env does not have `num_envs` on its env axis.
+    """
+    check_divisible(num_envs, mesh.shape[ENV_AXIS])
+    full = replicated(mesh)
+
+    def split(axis: int, where: str):
+        spec = NamedSharding(mesh, PartitionSpec(*([None] * axis), ENV_AXIS))
+
+        def leaf(path: Any, x: Any) -> NamedSharding:
+            shape = np.shape(x)
+            if len(shape) <= axis or shape[axis] != num_envs:
+                name = f"{where}{jax.tree_util.keystr(path)}"
+                raise ValueError(
+                    f"{name} has shape {shape}, but its axis {axis} should be the "
+                    f"{num_envs} envs. Fix: pass the run's num_envs."
+                )
+            return spec
+
+        return leaf
+
+    def buffer_shardings(buffer: replay.ReplayBuffer | None, where: str):
+        if buffer is None:
+            return None
+        data = jax.tree_util.tree_map_with_path(split(1, f"{where}.data"), buffer.data)
+        return buffer.replace(data=data, ptr=full, size=full)
+
+    shardings = jax.tree.map(lambda _: full, state)
+    return shardings.replace(
+        env=jax.tree_util.tree_map_with_path(split(0, "env"), state.env),
+        buffer=buffer_shardings(state.buffer, "buffer"),
+        demo_buffer=buffer_shardings(state.demo_buffer, "demo_buffer"),
+    )
+
+
+def shard_train_state(state: TrainState, mesh: Mesh, num_envs: int) -> TrainState:
+    """`state` placed on `mesh`: envs split over the devices, the rest replicated."""
+    return jax.device_put(state, train_state_shardings(state, mesh, num_envs))
+
+
+def with_shardings(abstract: T, shardings: T) -> T:
+    """`abstract` (`jax.ShapeDtypeStruct` leaves) carrying `shardings`: a restore target.
+
+    `checkpoint.restore(directory, with_shardings(abstract, s))` reads each leaf straight into
+    its shards, whatever layout (device count) the checkpoint was saved from.
+    """
+    return jax.tree.map(
+        lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), abstract, shardings
+    )

@@ -1,0 +1,214 @@
+"""Data-parallel training over the `envs` mesh axis: same learning on 2 devices as on 1, a split env
+axis, checkpoints that move between device counts, and a clear error for uneven splits.
+
+JAX fixes the CPU device count when it starts, so the 2-device checks run once, in a subprocess
+with `--xla_force_host_platform_device_count=2`, and report back as JSON; the tests below read
+that report. The subprocess compiles the tiny epoch of `tests/test_training.py` for a 1-device and
+a 2-device mesh (about 45 s on 2 CPU cores, most of this file's cost).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import pytest
+
+from mjx_reach import sharding
+
+RTOL, ATOL = 1e-4, 1e-5
+EPOCHS = 3
+
+SCRIPT = textwrap.dedent(
+    """
+    import json, sys, tempfile
+
+    import jax
+    import numpy as np
+
+    from mjx_reach import checkpoint, sac, sharding, training
+    from mjx_reach.env import EnvConfig
+
+    RTOL, ATOL, EPOCHS = {rtol}, {atol}, {epochs}
+    FAST_COMPILE = {{"xla_backend_optimization_level": 0}}
+    ENV = EnvConfig(
+        episode_length=30, target_low=(0.127, 0.092, 0.28), target_high=(0.167, 0.132, 0.31)
+    )
+    SAC = sac.SACConfig(
+        batch_size=16, updates_per_step=2, actor_hidden=(32, 32), critic_hidden=(32, 32),
+        buffer_size=2000, min_replay_size=40, actor_lr=1e-3, critic_lr=1e-3,
+    )
+    NUM_ENVS = 4
+    trainer = training.Trainer(
+        training.TrainConfig(num_envs=NUM_ENVS, steps_per_epoch=10), ENV, SAC
+    )
+    key = jax.random.key(0)
+    abstract = jax.eval_shape(trainer.init, key)
+    epoch = trainer.make_epoch()
+    report = {{"device_count": jax.device_count()}}
+    compiles = []  # XLA compilations of anything, as jax.monitoring reports them
+    jax.monitoring.register_event_duration_secs_listener(
+        lambda event, _, **kw: compiles.append(event)
+        if event == "/jax/core/compile/backend_compile_duration"
+        else None
+    )
+
+    def leaves(tree):
+        out = {{}}
+        for path, x in jax.tree_util.tree_flatten_with_path(tree)[0]:
+            if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+                x = jax.random.key_data(x)
+            out[jax.tree_util.keystr(path)] = np.asarray(x)
+        return out
+
+    def not_close(a, b):
+        la, lb = leaves(a), leaves(b)
+        return [k for k in lb if not np.allclose(la[k], lb[k], rtol=RTOL, atol=ATOL)]
+
+    def not_equal(a, b):
+        la, lb = leaves(a), leaves(b)
+        return [k for k in lb if la[k].dtype != lb[k].dtype or la[k].tobytes() != lb[k].tobytes()]
+
+    def layout(state):
+        qpos, action = state.env.data.qpos, state.buffer.data["action"]
+        return {{
+            "qpos_devices": qpos.sharding.num_devices,
+            "qpos_shards": sorted({{tuple(s.data.shape) for s in qpos.addressable_shards}}),
+            "rng_devices": state.env.info["rng"].sharding.num_devices,
+            "action_shards": sorted({{tuple(s.data.shape) for s in action.addressable_shards}}),
+            "agent_replicated": all(
+                x.sharding.is_fully_replicated for x in jax.tree.leaves(state.agent)
+            ),
+            "key_replicated": state.key.sharding.is_fully_replicated,
+        }}
+
+    meshes, shardings, epochs, states = {{}}, {{}}, {{}}, {{}}
+    for n in (1, 2):
+        mesh = sharding.make_mesh(n)
+        s = sharding.train_state_shardings(abstract, mesh, NUM_ENVS)
+        init = jax.jit(trainer.init, out_shardings=s, compiler_options=FAST_COMPILE)
+        ep = jax.jit(
+            epoch,
+            in_shardings=(s,),
+            out_shardings=(s, sharding.replicated(mesh)),
+            donate_argnums=0,
+            compiler_options=FAST_COMPILE,
+        )
+        state = init(key)
+        for _ in range(EPOCHS):
+            state, metrics = ep(state)
+        meshes[n], shardings[n], epochs[n], states[n] = mesh, s, ep, state
+        report[f"layout_{{n}}"] = layout(state)
+        report[f"updates_{{n}}"] = int(state.agent.step)
+        report[f"metrics_sharded_{{n}}"] = all(
+            m.sharding.is_fully_replicated for m in metrics.values()
+        )
+    report["agent_not_close"] = not_close(states[2].agent, states[1].agent)
+    diffs = [
+        float(np.max(np.abs(a.astype(np.float64) - b.astype(np.float64))))
+        for a, b in zip(leaves(states[2].agent).values(), leaves(states[1].agent).values())
+        if a.dtype.kind == "f" and a.size
+    ]
+    report["agent_max_abs_diff"] = max(diffs)
+    report["buffer_not_close"] = not_close(states[2].buffer, states[1].buffer)
+
+    # Checkpoints across device counts: saved from one layout, restored into the other's target.
+    for saved, target in ((2, 1), (1, 2)):
+        with tempfile.TemporaryDirectory() as tmp:
+            with checkpoint.CheckpointSaver(tmp) as saver:
+                saver.save(EPOCHS, states[saved], {{"saved_on": saved}})
+            goal = sharding.with_shardings(checkpoint.abstract_state(abstract), shardings[target])
+            restored, config, _ = checkpoint.restore(tmp, goal)
+        name = f"restore_{{saved}}_to_{{target}}"
+        report[name] = {{
+            "config": config,
+            "not_equal": not_equal(restored, states[saved]),
+            "layout": layout(restored),
+        }}
+        # Training goes on from the restored state with the target's compiled epoch, no recompile.
+        before = len(compiles)
+        restored, metrics = epochs[target](restored)
+        report[name]["compiles"] = len(compiles) - before
+        report[name]["finite"] = all(bool(np.isfinite(m)) for m in jax.device_get(metrics).values())
+
+    uneven = training.Trainer(training.TrainConfig(num_envs=3, steps_per_epoch=10), ENV, SAC)
+    try:
+        sharding.train_state_shardings(jax.eval_shape(uneven.init, key), meshes[2], 3)
+        report["uneven_error"] = None
+    except ValueError as e:
+        report["uneven_error"] = str(e)
+    report["total_compiles"] = len(compiles)
+    print("REPORT " + json.dumps(report))
+    """
+)
+
+
+@pytest.fixture(scope="module")
+def report() -> dict:
+    """Run the 2-device checks in a fresh interpreter and parse its JSON report."""
+    code = SCRIPT.format(rtol=RTOL, atol=ATOL, epochs=EPOCHS)
+    env = {
+        **os.environ,
+        "XLA_FLAGS": "--xla_force_host_platform_device_count=2 --xla_cpu_use_fusion_emitters=false",
+        "JAX_PLATFORMS": "cpu",
+    }
+    result = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600
+    )
+    assert result.returncode == 0, f"subprocess failed:\n{result.stderr[-4000:]}"
+    lines = [line for line in result.stdout.splitlines() if line.startswith("REPORT ")]
+    assert lines, f"no report in the output:\n{result.stdout[-2000:]}\n{result.stderr[-2000:]}"
+    return json.loads(lines[-1].removeprefix("REPORT "))
+
+
+def test_two_devices_learn_the_same_params_as_one(report):
+    assert report["device_count"] == 2
+    # 40 transitions are sampleable after the first epoch: SAC updated in the later ones.
+    assert report["updates_1"] > 0 and report["updates_2"] == report["updates_1"]
+    assert report["agent_not_close"] == [], report["agent_max_abs_diff"]
+    assert report["buffer_not_close"] == []
+
+
+def test_env_axis_is_split_and_learner_replicated(report):
+    one, two = report["layout_1"], report["layout_2"]
+    assert one["qpos_devices"] == 1 and one["qpos_shards"][0][0] == 4
+    assert two["qpos_devices"] == 2 and two["rng_devices"] == 2
+    # Each device holds half of the envs: (2, nq) env rows, (T, 2, 6) buffer columns.
+    assert [shape[0] for shape in two["qpos_shards"]] == [2]
+    assert [shape[1:] for shape in two["action_shards"]] == [[2, 6]]
+    assert two["agent_replicated"] and two["key_replicated"]
+    assert report["metrics_sharded_2"]
+
+
+@pytest.mark.parametrize("name", ["restore_2_to_1", "restore_1_to_2"])
+def test_checkpoint_moves_between_device_counts(report, name):
+    restored = report[name]
+    saved, target = int(name[-6]), int(name[-1])
+    assert restored["config"] == {"saved_on": saved}
+    assert restored["not_equal"] == [], "restored leaves differ from the saved state"
+    assert restored["layout"]["qpos_devices"] == target
+    assert restored["layout"]["agent_replicated"]
+    assert restored["finite"]
+    assert report["total_compiles"] > 0, "the compile counter counts nothing"
+    assert restored["compiles"] == 0, "the restored layout made the epoch compile again"
+
+
+def test_uneven_split_names_both_numbers(report):
+    message = report["uneven_error"]
+    assert message is not None
+    assert "num_envs 3" in message and "2 devices" in message and "--num-envs 4" in message
+
+
+def test_check_divisible_and_mesh_size_errors():
+    sharding.check_divisible(8, 4)
+    with pytest.raises(ValueError, match=r"num_envs 6 is not divisible by the 4 devices"):
+        sharding.check_divisible(6, 4)
+    with pytest.raises(ValueError, match="--devices between 1 and"):
+        sharding.make_mesh(jax.device_count() + 1)
+    with pytest.raises(ValueError, match="--devices between 1 and"):
+        sharding.make_mesh(0)
+    assert sharding.make_mesh(1).shape == {sharding.ENV_AXIS: 1}
