@@ -131,6 +131,8 @@ class DetectorConfig:
 
 FEATURE_STRIDES = (2, 4, 8)
 """Strides of the feature maps the predictors read (32x32, 16x16, 8x8 for 64x64 frames)."""
+_DEFAULT_CFG = DetectorConfig()
+_DEFAULT_ENV = EnvConfig()
 
 
 # ---- default boxes, IoU, encoding ---------------------------------------------------------------
@@ -442,7 +444,7 @@ def make_train_step(cfg: DetectorConfig) -> Callable[[TrainState, Batch], tuple[
         grads, metrics = jax.grad(loss_fn, has_aux=True)(state.params, batch)
         updates, opt_state = opt.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
-        metrics["train/grad_norm"] = optax.global_norm(grads)
+        metrics["train/grad_norm"] = optax.tree.norm(grads)
         return state.replace(params=params, opt_state=opt_state, step=state.step + 1), metrics
 
     return train_step
@@ -689,7 +691,7 @@ def render_batch(
 
 
 def sample_scene(
-    key: jax.Array, n: int, cfg: DetectorConfig, env_cfg: EnvConfig = EnvConfig()
+    key: jax.Array, n: int, cfg: DetectorConfig, env_cfg: EnvConfig = _DEFAULT_ENV
 ) -> tuple[jax.Array, jax.Array]:
     """Random arm poses (n, 6) (home pose + uniform `joint_noise`) and ball positions (n, 3)
     (uniform in the target box grown by `target_margin`, or near the tip for a fraction)."""
@@ -719,7 +721,7 @@ def sample_scene(
 
 
 def make_dataset_batch(
-    key: jax.Array, n: int, cfg: DetectorConfig = DetectorConfig(), env_cfg: EnvConfig = EnvConfig()
+    key: jax.Array, n: int, cfg: DetectorConfig = _DEFAULT_CFG, env_cfg: EnvConfig = _DEFAULT_ENV
 ) -> Batch:
     """`n` freshly simulated, rendered and labelled front-camera frames (jittable; `n`, `cfg`
     and `env_cfg` static)."""
@@ -814,6 +816,7 @@ def evaluate(
     gen = jax.jit(make_dataset_batch, static_argnums=(1, 2))
     detect = make_detect(cfg)
     batches, dets = [], []
+    chunk = min(chunk, num_frames)
     for i in range(max(1, math.ceil(num_frames / chunk))):
         b = gen(jax.random.fold_in(key, i), chunk, eval_cfg)
         batches.append(b)

@@ -1,0 +1,221 @@
+"""Tests of the MobileNet-SSD-lite detector: box maths against hand-computed cases, NMS, labels
+from the segmentation against the pinhole projection, overfitting one batch, checkpoints."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mjx_reach import checkpoint
+from mjx_reach import detector as D
+from mjx_reach.env import EnvConfig
+
+TINY = D.DetectorConfig(width_mult=0.25, learning_rate=5e-3, colour_jitter=0.0)
+N = 8  # frames per generated batch, everywhere, so the renderer compiles once per function
+
+
+def test_iou_hand_cases():
+    a = jnp.asarray([[0.0, 0.0, 2.0, 2.0], [0.0, 0.0, 1.0, 1.0]])
+    b = jnp.asarray([[1.0, 1.0, 3.0, 3.0], [0.0, 0.0, 2.0, 2.0], [5.0, 5.0, 6.0, 6.0]])
+    expected = np.asarray([[1 / 7, 1.0, 0.0], [0.0, 0.25, 0.0]])
+    np.testing.assert_allclose(np.asarray(D.iou(a, b)), expected, atol=1e-6)
+    # Degenerate (zero-area) boxes give 0, not NaN.
+    z = jnp.zeros((1, 4))
+    assert float(D.iou(z, z)[0, 0]) == 0.0
+
+
+def test_match_hand_case():
+    # Priors (cx, cy, w, h): an exact copy of object 0, one shifted (IoU 7/9 with it), one far
+    # away, and one best-but-poor prior for the tiny object 1 (IoU 0.25 < 0.5).
+    priors = jnp.asarray(
+        [
+            [0.25, 0.25, 0.2, 0.2],
+            [0.275, 0.25, 0.2, 0.2],
+            [0.8, 0.2, 0.1, 0.1],
+            [0.7, 0.7, 0.1, 0.1],
+        ]
+    )
+    gt = jnp.asarray([[0.15, 0.15, 0.35, 0.35], [0.65, 0.65, 0.7, 0.7], [0.8, 0.15, 0.85, 0.25]])
+    labels = jnp.asarray([1, 2, 1])
+    valid = jnp.asarray([1.0, 1.0, 0.0])  # the third object is invalid: prior 2 stays background
+    np.testing.assert_allclose(
+        float(D.iou(D.center_to_corners(priors[1:2]), gt[:1])[0, 0]), 7 / 9, atol=1e-5
+    )
+    out_labels, offsets = D.match(gt, labels, valid, priors, 0.5, (0.1, 0.2))
+    np.testing.assert_array_equal(np.asarray(out_labels), [1, 1, 0, 2])
+    np.testing.assert_allclose(np.asarray(offsets[0]), 0.0, atol=1e-5)
+    # Prior 1: centre 0.025 left of it over 0.1 * 0.2, same size.
+    np.testing.assert_allclose(np.asarray(offsets[1]), [-1.25, 0.0, 0.0, 0.0], atol=1e-5)
+    # Prior 3 (0.65..0.75) -> object 1 (0.65..0.7): centre -0.025 / (0.1 * 0.1), log(0.5) / 0.2.
+    np.testing.assert_allclose(
+        np.asarray(offsets[3]), [-2.5, -2.5, np.log(0.5) / 0.2, np.log(0.5) / 0.2], atol=1e-5
+    )
+
+
+def test_encode_decode_round_trip():
+    k1, k2, k3 = jax.random.split(jax.random.key(0), 3)
+    lo = jax.random.uniform(k1, (64, 2), maxval=0.8)
+    boxes = jnp.concatenate(
+        [lo, lo + jax.random.uniform(k2, (64, 2), minval=0.01, maxval=0.2)], axis=-1
+    )
+    priors = jnp.asarray(D.default_boxes(TINY))[jax.random.randint(k3, (64,), 0, 5000)]
+    back = D.decode(D.encode(boxes, priors, (0.1, 0.2)), priors, (0.1, 0.2))
+    np.testing.assert_allclose(np.asarray(back), np.asarray(boxes), atol=1e-5)
+
+
+def test_default_boxes_layout():
+    priors = D.default_boxes(D.DetectorConfig())
+    # 32x32, 16x16, 8x8 maps with 2 square sizes + 2 aspect ratios each.
+    assert priors.shape == ((32 * 32 + 16 * 16 + 8 * 8) * 4, 4)
+    np.testing.assert_allclose(priors[0], [1 / 64, 1 / 64, 3 / 64, 3 / 64], atol=1e-6)
+    assert priors[:, :2].min() > 0 and priors[:, :2].max() < 1
+
+
+def test_nms_keeps_best_of_overlapping_and_jits():
+    boxes = jnp.asarray(
+        [
+            [0.1, 0.1, 0.3, 0.3],  # 0.8
+            [0.11, 0.1, 0.31, 0.3],  # 0.9: best, overlaps box 0 by ~0.9
+            [0.6, 0.6, 0.7, 0.7],  # 0.5: separate
+            [0.6, 0.6, 0.7, 0.71],  # 0.3: overlaps box 2
+            [0.0, 0.9, 0.05, 0.95],  # 0.1
+        ]
+    )
+    scores = jnp.asarray([0.8, 0.9, 0.5, 0.3, 0.1])
+    fn = jax.jit(lambda b, s: D.nms(b, s, 0.45, top_k=5, max_out=4))
+    out_boxes, out_scores, kept = fn(boxes, scores)
+    np.testing.assert_allclose(np.asarray(out_scores[:3]), [0.9, 0.5, 0.1], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(out_boxes[0]), np.asarray(boxes[1]))
+    np.testing.assert_array_equal(np.asarray(kept), [True, True, True, False])
+    # Fewer candidates than outputs: padded, static shapes.
+    out_boxes, out_scores, kept = jax.jit(lambda b, s: D.nms(b, s, 0.45, 8, 8))(boxes, scores)
+    assert out_boxes.shape == (8, 4) and kept.shape == (8,) and int(kept.sum()) == 3
+
+
+def test_average_precision_voc_all_points():
+    # Ranked: TP, FP, TP of 2 objects: precision 1, 1/2, 2/3 at recall 1/2, 1/2, 1.
+    ap = D.average_precision(np.asarray([0.9, 0.8, 0.7]), np.asarray([True, False, True]), 2)
+    assert ap == pytest.approx(0.5 * 1.0 + 0.5 * (2 / 3))
+    # A missed object caps recall: AP 0.5.
+    assert D.average_precision(np.asarray([0.9]), np.asarray([True]), 2) == pytest.approx(0.5)
+
+
+@pytest.fixture(scope="module")
+def render_batch():
+    return jax.jit(D.render_batch, static_argnums=0)
+
+
+def test_labels_match_pinhole_projection(render_batch):
+    # Home pose (head above the target box) and balls clear of the arm, plus one under the
+    # floor (hidden) and one far to the side (out of view).
+    home = jnp.broadcast_to(jnp.asarray(EnvConfig().home_qpos), (N, 6))
+    balls = jnp.asarray(
+        [
+            [0.2, 0.2, 0.08],
+            [0.2, -0.2, 0.08],
+            [0.35, 0.2, 0.3],
+            [0.35, -0.22, 0.25],
+            [0.15, 0.0, 0.06],
+            [0.4, 0.1, 0.1],
+            [0.3, 0.0, -0.2],
+            [0.3, 3.0, 0.2],
+        ]
+    )
+    b = render_batch(TINY, home, balls)
+    valid = np.asarray(b.valid)
+    np.testing.assert_array_equal(valid[:, 0], 1.0)  # the head is always in view here
+    np.testing.assert_array_equal(valid[:, 1], [1, 1, 1, 1, 1, 1, 0, 0])
+    np.testing.assert_array_equal(np.asarray(b.boxes[6:, 1]), 0.0)
+    px = np.asarray(b.boxes[:6, 1]) * TINY.image_size
+    centre = (px[:, :2] + px[:, 2:]) / 2
+    np.testing.assert_allclose(centre, np.asarray(b.ball_uv[:6]), atol=1.0)
+    # Box size vs the projected diameter 2 f r / depth (within the 1-px quantisation).
+    sim = D._sim(TINY.image_size)
+    cam = sim.mj_model.cam_pos[sim.cam]
+    depth = np.linalg.norm(np.asarray(balls[:6]) - cam, axis=-1)  # close to the planar depth
+    diameter = 2 * sim.focal * 0.025 / depth
+    np.testing.assert_allclose(px[:, 2] - px[:, 0], diameter, atol=1.5)
+    assert b.images.shape == (N, 64, 64, 3) and b.images.dtype == jnp.uint8
+
+
+def test_generated_batch_labels_are_consistent():
+    gen = jax.jit(D.make_dataset_batch, static_argnums=(1, 2))
+    b = gen(jax.random.key(0), N, TINY)
+    valid, boxes = np.asarray(b.valid) > 0, np.asarray(b.boxes)
+    assert valid.any()
+    assert np.all(boxes[valid][:, 2:] > boxes[valid][:, :2])
+    assert np.all(boxes[~valid] == 0.0)
+    assert np.all((boxes >= 0) & (boxes <= 1))
+    # The ball's box holds the projection of its centre, where the ball is in view.
+    uv = np.asarray(b.ball_uv) / TINY.image_size
+    ball = boxes[:, 1]
+    sel = valid[:, 1]
+    lo, hi = ball[sel, :2] - 1.5 / 64, ball[sel, 2:] + 1.5 / 64
+    assert np.all((uv[sel] >= lo) & (uv[sel] <= hi))
+
+
+@pytest.fixture(scope="module")
+def overfit():
+    """Train TINY for 150 steps on one batch of N frames; one jitted scan, traces counted."""
+    gen = jax.jit(D.make_dataset_batch, static_argnums=(1, 2))
+    batch = gen(jax.random.key(3), N, TINY)
+    step = D.make_train_step(TINY)
+    traces = []
+
+    def counted(state, batch):
+        traces.append(1)
+        return step(state, batch)
+
+    jitted = jax.jit(counted)
+
+    @jax.jit
+    def run(state, batch):
+        return jax.lax.scan(lambda s, _: step(s, batch), state, None, length=150)
+
+    state = D.init_train_state(TINY, jax.random.key(0))
+    state, first = jitted(state, batch)
+    state, _ = jitted(state, batch)
+    state, metrics = run(state, batch)
+    return batch, state, first, metrics, traces
+
+
+def test_loss_decreases_and_overfits_one_batch(overfit):
+    batch, state, first, metrics, traces = overfit
+    assert len(traces) == 1  # two calls, one trace
+    losses = np.asarray(metrics["train/loss"])
+    assert np.all(np.isfinite(losses))
+    assert losses[-1] < 0.3 * float(first["train/loss"])
+    det = D.make_detect(TINY)(state.params, batch.images)
+    result = D.evaluate_detections(det, batch, TINY.image_size)
+    assert result["eval/ap50_head"] >= 0.9
+    assert result["eval/ap50_ball"] >= 0.6
+    assert result["eval/ball_center_err_median_px"] <= 1.0
+
+
+def test_detect_shapes(overfit):
+    batch, state, *_ = overfit
+    det = D.make_detect(TINY)(state.params, batch.images)
+    k = TINY.max_detections
+    assert det.boxes.shape == (N, 2, k, 4) and det.scores.shape == (N, 2, k)
+    assert det.best_box.shape == (N, 2, 4) and det.found.shape == (N, 2)
+    assert det.found.dtype == jnp.bool_
+    np.testing.assert_allclose(np.asarray(det.best_box), np.asarray(det.boxes[:, :, 0]))
+
+
+def test_load_detector_missing_says_how_to_train(tmp_path):
+    with pytest.raises(checkpoint.CheckpointError, match="python -m mjx_reach.detector train"):
+        D.load_detector(tmp_path / "nothing")
+
+
+def test_checkpoint_round_trip(overfit, tmp_path):
+    _, state, *_ = overfit
+    out = checkpoint.prepare_run_dir(tmp_path / "det")
+    config = {"detector": dataclasses.asdict(TINY)}
+    with checkpoint.CheckpointSaver(checkpoint.checkpoint_dir(out)) as saver:
+        saver.save(150, {"params": state.params}, config)
+    cfg, params = D.load_detector(out)
+    assert cfg == TINY
+    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(state.params), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
