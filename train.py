@@ -26,7 +26,7 @@ import numpy as np
 import tyro
 from tqdm import tqdm
 
-from mjx_reach import checkpoint, curl, evaluation, logs, sac, training
+from mjx_reach import checkpoint, curl, evaluation, logs, sac, sharding, training
 from mjx_reach.env import EnvConfig, ReachEnv
 from mjx_reach.pipelines import get_pipeline
 
@@ -84,6 +84,13 @@ class TrainArgs:
     """Continue the run in --logdir from its latest checkpoint (its saved config is used)."""
     overwrite: bool = False
     """Clear an existing run in --logdir and start over."""
+    devices: int | None = None
+    """Devices to split the envs over (data parallel, learner replicated); default all visible.
+    --num-envs must be a multiple of it. A run resumes on any device count (docs/MULTI_GPU.md)."""
+    distributed: bool = False
+    """Multi-host run: call `jax.distributed.initialize()` first (coordinator, process count and
+    id from the cluster's environment, e.g. SLURM, or JAX_COORDINATOR_ADDRESS,
+    JAX_NUM_PROCESSES, JAX_PROCESS_ID); the mesh then spans every host's devices."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -209,11 +216,16 @@ def check_finite(metrics: dict[str, float], epoch: int, saver: checkpoint.Checkp
 
 
 def train(args: TrainArgs) -> None:
+    if args.distributed:  # before anything else touches a JAX backend
+        jax.distributed.initialize()
     if args.resume and args.logdir is None:
         raise ValueError("--resume needs --logdir: the run directory to continue")
     # Check every flag before touching the disk: a rejected command must neither create a run
     # directory nor, with --overwrite, clear an earlier run's.
     build_configs(args)
+    mesh = sharding.make_mesh(args.devices)
+    if not args.resume:  # a resumed run's num_envs is checked once its config is read
+        sharding.check_divisible(args.num_envs, mesh.size)
     logdir = args.logdir or default_logdir(args)
     checkpoint.prepare_run_dir(logdir, overwrite=args.overwrite, resume=args.resume)
     ckpt_dir = checkpoint.checkpoint_dir(logdir)
@@ -228,22 +240,31 @@ def train(args: TrainArgs) -> None:
         trainer = training.Trainer(*build_configs(args), curl_config=args.curl)
     cfg = trainer.config
     key = jax.random.key(cfg.seed)
-    epoch_fn = jax.jit(trainer.make_epoch(), donate_argnums=0)
+    # Envs split over the mesh, learner replicated; the epoch keeps that layout.
+    shapes = jax.eval_shape(trainer.init, key)
+    layout = sharding.train_state_shardings(shapes, mesh, cfg.num_envs)
+    epoch_fn = jax.jit(
+        trainer.make_epoch(),
+        in_shardings=(layout,),
+        out_shardings=(layout, sharding.replicated(mesh)),
+        donate_argnums=0,
+    )
 
     device = jax.devices()[0]
     print(
         f"mjx_reach: {cfg.pipeline} pipeline, {cfg.num_envs} envs, {cfg.episodes} episodes, "
-        f"on {device.platform} ({device.device_kind}); run directory {logdir}"
+        f"on {mesh.size} x {device.platform} ({device.device_kind}); run directory {logdir}"
     )
     start = time.perf_counter()
     if args.resume:
-        abstract = checkpoint.abstract_state(jax.eval_shape(trainer.init, key))
+        # Read straight into this run's layout, whatever device count saved it.
+        abstract = sharding.with_shardings(checkpoint.abstract_state(shapes), layout)
         state, _, epoch = checkpoint.restore(ckpt_dir, abstract)
         print(f"resumed from epoch {epoch}: {int(state.stats.finished)} episodes done")
     else:
         if cfg.demos:
             print(f"recording {cfg.demo_envs} expert demos ...")
-        state = jax.jit(trainer.init)(key)
+        state = jax.jit(trainer.init, out_shardings=layout)(key)
         epoch = 0
     config_json = configs_to_json(trainer)
     (logdir / "config.json").write_text(json.dumps(config_json, indent=2))
