@@ -87,7 +87,10 @@ class DetectorConfig:
     loc_weight: float = 1.0
     """alpha of SSD's loss: weight of the localisation term."""
     learning_rate: float = 1e-3
-    """Adam step size."""
+    """Adam step size (the peak of the schedule)."""
+    decay_steps: int = 0
+    """Cosine decay of the step size to 1% over this many steps after a 2% warm-up; 0 keeps it
+    constant (the CLI sets it to --steps)."""
     grad_clip: float = 10.0
     """Gradients are clipped to this global norm."""
     background_prior: float = 0.99
@@ -379,10 +382,19 @@ class TrainState:
 
 
 def make_optimizer(cfg: DetectorConfig) -> optax.GradientTransformation:
+    lr: float | optax.Schedule = cfg.learning_rate
+    if cfg.decay_steps > 0:
+        lr = optax.warmup_cosine_decay_schedule(
+            0.0,
+            cfg.learning_rate,
+            warmup_steps=max(1, cfg.decay_steps // 50),
+            decay_steps=cfg.decay_steps,
+            end_value=cfg.learning_rate * 0.01,
+        )
     if cfg.weight_decay > 0:
-        opt = optax.adamw(cfg.learning_rate, weight_decay=cfg.weight_decay)
+        opt = optax.adamw(lr, weight_decay=cfg.weight_decay)
     else:
-        opt = optax.adam(cfg.learning_rate)
+        opt = optax.adam(lr)
     return optax.chain(optax.clip_by_global_norm(cfg.grad_clip), opt)
 
 
@@ -796,6 +808,16 @@ def evaluate_detections(
         axis=-1,
     )
     out["eval/ball_center_err_median_px"] = float(np.median(err)) if len(err) else float("nan")
+    # Over every labelled ball, found or not (the best box whatever its score).
+    lab = valid[:, 1]
+    err_all = np.linalg.norm(
+        np.asarray(box_centers_px(det.best_box[:, 1], image_size))[lab]
+        - np.asarray(box_centers_px(batch.boxes[:, 1], image_size))[lab],
+        axis=-1,
+    )
+    out["eval/ball_center_err_median_px_all"] = (
+        float(np.median(err_all)) if len(err_all) else float("nan")
+    )
     out["eval/ball_center_err_p90_px"] = float(np.percentile(err, 90)) if len(err) else float("nan")
     out["eval/frames"] = float(boxes.shape[0])
     out["eval/ball_labelled_frac"] = float(valid[:, 1].mean())
@@ -918,10 +940,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--width-mult", type=float, default=DetectorConfig.width_mult)
     p.add_argument("--learning-rate", type=float, default=DetectorConfig.learning_rate)
+    p.add_argument(
+        "--lr-decay",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="cosine-decay the step size over --steps",
+    )
     p.add_argument("--chunk", type=int, default=25, help="train steps per jitted call")
     p.add_argument("--eval-frames", type=int, default=1024)
     args = parser.parse_args(argv)
-    cfg = DetectorConfig(width_mult=args.width_mult, learning_rate=args.learning_rate)
+    cfg = DetectorConfig(
+        width_mult=args.width_mult,
+        learning_rate=args.learning_rate,
+        decay_steps=args.steps if args.lr_decay else 0,
+    )
     result = train(
         cfg,
         args.steps,

@@ -2,6 +2,7 @@
 from the segmentation against the pinhole projection, overfitting one batch, checkpoints."""
 
 import dataclasses
+import json
 
 import jax
 import jax.numpy as jnp
@@ -158,7 +159,7 @@ def test_generated_batch_labels_are_consistent():
 
 @pytest.fixture(scope="module")
 def overfit():
-    """Train TINY for 150 steps on one batch of N frames; one jitted scan, traces counted."""
+    """Train TINY for 150 steps on one batch of N frames, counting the step's traces."""
     gen = jax.jit(D.make_dataset_batch, static_argnums=(1, 2))
     batch = gen(jax.random.key(3), N, TINY)
     step = D.make_train_step(TINY)
@@ -168,25 +169,20 @@ def overfit():
         traces.append(1)
         return step(state, batch)
 
-    jitted = jax.jit(counted)
-
-    @jax.jit
-    def run(state, batch):
-        return jax.lax.scan(lambda s, _: step(s, batch), state, None, length=150)
-
+    jitted = jax.jit(counted, donate_argnums=0)
     state = D.init_train_state(TINY, jax.random.key(0))
-    state, first = jitted(state, batch)
-    state, _ = jitted(state, batch)
-    state, metrics = run(state, batch)
-    return batch, state, first, metrics, traces
+    losses = []
+    for _ in range(150):
+        state, metrics = jitted(state, batch)
+        losses.append(metrics["train/loss"])
+    return batch, state, np.asarray(losses), traces
 
 
 def test_loss_decreases_and_overfits_one_batch(overfit):
-    batch, state, first, metrics, traces = overfit
-    assert len(traces) == 1  # two calls, one trace
-    losses = np.asarray(metrics["train/loss"])
+    batch, state, losses, traces = overfit
+    assert len(traces) == 1  # 150 calls, one trace
     assert np.all(np.isfinite(losses))
-    assert losses[-1] < 0.3 * float(first["train/loss"])
+    assert losses[-1] < 0.3 * losses[0]
     det = D.make_detect(TINY)(state.params, batch.images)
     result = D.evaluate_detections(det, batch, TINY.image_size)
     assert result["eval/ap50_head"] >= 0.9
@@ -219,3 +215,19 @@ def test_checkpoint_round_trip(overfit, tmp_path):
     assert cfg == TINY
     for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(state.params), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_cli_train_saves_and_reports(tmp_path, capsys):
+    out = tmp_path / "cli"
+    argv = ["train", "--steps", "2", "--batch-size", "4", "--out", str(out)]
+    argv += ["--width-mult", "0.25", "--eval-frames", "4", "--chunk", "2"]
+    assert D.main(argv) == 0
+    assert "AP@0.5 head" in capsys.readouterr().out
+    result = json.loads((out / "eval.json").read_text())
+    assert {"eval/ap50_head", "eval/ap50_ball", "eval/ball_center_err_median_px"} <= set(result)
+    cfg, params = D.load_detector(out)
+    assert cfg.width_mult == 0.25 and cfg.decay_steps == 2
+    shapes = jax.eval_shape(lambda: D.init_params(cfg, jax.random.key(0)))
+    assert jax.tree.structure(params) == jax.tree.structure(shapes)
+    with pytest.raises(checkpoint.RunDirError):  # no silent overwrite of a finished run
+        D.main(argv)
