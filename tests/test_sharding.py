@@ -17,8 +17,10 @@ import textwrap
 
 import jax
 import pytest
+from jax.sharding import PartitionSpec as P
 
-from mjx_reach import sharding
+from mjx_reach import sac, sharding, training
+from mjx_reach.env import EnvConfig
 
 RTOL, ATOL = 1e-4, 1e-5
 EPOCHS = 3
@@ -212,3 +214,25 @@ def test_check_divisible_and_mesh_size_errors():
     with pytest.raises(ValueError, match="--devices between 1 and"):
         sharding.make_mesh(0)
     assert sharding.make_mesh(1).shape == {sharding.ENV_AXIS: 1}
+
+
+def test_layout_of_every_part_demo_buffer_included():
+    small = sac.SACConfig(
+        batch_size=16, actor_hidden=(32, 32), critic_hidden=(32, 32), buffer_size=2000
+    )
+    config = training.TrainConfig(num_envs=4, demos=4, demo_mode="separate")
+    trainer = training.Trainer(config, EnvConfig(episode_length=30), small)
+    shapes = jax.eval_shape(trainer.init, jax.random.key(0))
+    layout = sharding.train_state_shardings(shapes, sharding.make_mesh(1), 4)
+
+    def specs(tree):
+        return {s.spec for s in jax.tree.leaves(tree)}
+
+    assert specs(layout.env) == {P(sharding.ENV_AXIS)}
+    for buffer in (layout.buffer, layout.demo_buffer):
+        assert specs(buffer.data) == {P(None, sharding.ENV_AXIS)}
+        assert specs((buffer.ptr, buffer.size)) == {P()}
+    assert specs((layout.agent, layout.stats, layout.key, layout.env_steps)) == {P()}
+    # A num_envs that is not the state's: the first env leaf is named.
+    with pytest.raises(ValueError, match=r"env\..* should be the 2 envs"):
+        sharding.train_state_shardings(shapes, sharding.make_mesh(1), 2)
