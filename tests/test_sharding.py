@@ -14,6 +14,7 @@ import os
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import jax
 import pytest
@@ -22,6 +23,7 @@ from jax.sharding import PartitionSpec as P
 from mjx_reach import sac, sharding, training
 from mjx_reach.env import EnvConfig
 
+ROOT = Path(__file__).resolve().parents[1]  # where train.py lives
 RTOL, ATOL = 1e-4, 1e-5
 EPOCHS = 3
 
@@ -236,3 +238,17 @@ def test_layout_of_every_part_demo_buffer_included():
     # A num_envs that is not the state's: the first env leaf is named.
     with pytest.raises(ValueError, match=r"env\..* should be the 2 envs"):
         sharding.train_state_shardings(shapes, sharding.make_mesh(1), 2)
+
+
+def test_importing_train_starts_no_backend():
+    # `--distributed` calls jax.distributed.initialize() first thing in train(), which JAX
+    # refuses once a backend exists: importing the CLI and the package must not create one.
+    code = (
+        "import train\n"
+        "from jax._src import xla_bridge\n"
+        "assert not xla_bridge._backends, sorted(xla_bridge._backends)\n"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT
+    )
+    assert result.returncode == 0, result.stderr[-2000:]
