@@ -64,6 +64,9 @@ class TrainArgs:
     """Override the preset's batch size."""
     updates_per_step: int | None = None
     """Override the preset's gradient updates per env step."""
+    backup_entropy: bool | None = None
+    """Entropy bonus in the critic target; default on, except off for --reward sparse (a sparse
+    reward with termination on success cannot outweigh the bonus the agent loses by ending)."""
     buffer_size: int | None = None
     """Override the preset's replay capacity (transitions). Pixel runs store 24.6 kB a frame and
     default to 1e5 (the paper's): 2.5 GB on the device and in every checkpoint."""
@@ -126,6 +129,9 @@ def build_configs(args: TrainArgs) -> tuple[training.TrainConfig, EnvConfig, sac
     for name, value in overrides.items():
         if value < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
+    overrides["backup_entropy"] = (
+        args.reward != "sparse" if args.backup_entropy is None else args.backup_entropy
+    )
     if args.buffer_size is None and get_pipeline(args.pipeline).render:
         # A 64x64 two-camera frame is 24.6 kB: the paper's 1e5 transitions are 2.5 GB.
         overrides["buffer_size"] = min(sac_config.buffer_size, PIXEL_BUFFER_SIZE)

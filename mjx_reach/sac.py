@@ -63,6 +63,10 @@ class SACConfig:
     """Initial temperature alpha."""
     autotune_alpha: bool = True
     """Learn alpha towards `target_entropy`; False keeps alpha at `init_alpha`."""
+    backup_entropy: bool = True
+    """Keep the entropy bonus -alpha log pi(a'|s') in the critic target (the SAC paper's soft
+    value). False (RLPD's option) backs up min Q' alone: with a sparse reward and termination on
+    success the bonus makes ending an episode look like a loss, so the agent learns to avoid it."""
     target_entropy: float | None = None
     """Entropy target of the temperature loss; None means -|A| (the SAC paper's heuristic)."""
     batch_size: int = 512
@@ -261,7 +265,9 @@ def soft_target(state: SACState, batch: Batch, key: jax.Array) -> jax.Array:
         {"params": state.target_critic_params}, batch["next_obs"], next_action
     )  # (num_qs, B)
     alpha = state.alpha
-    soft_value = jnp.min(next_q, axis=0) - alpha * next_log_prob
+    soft_value = jnp.min(next_q, axis=0)
+    if state.config.backup_entropy:
+        soft_value = soft_value - alpha * next_log_prob
     not_terminal = 1.0 - batch["terminal"].astype(jnp.float32)
     y = batch["reward"].astype(jnp.float32) + state.config.gamma * not_terminal * soft_value
     return jax.lax.stop_gradient(y)

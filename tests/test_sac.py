@@ -135,6 +135,19 @@ def _np_target(state: sac.SACState, batch: dict, key: jax.Array) -> np.ndarray:
     return np.asarray(batch["reward"]) + CFG.gamma * (1.0 - term) * (next_q - alpha * next_logp)
 
 
+def test_target_without_entropy_backup(state, batch):
+    # backup_entropy=False: y = r + gamma (1 - terminal) min Q'(s', a'), no -alpha log pi term.
+    key = jax.random.key(17)
+    plain = state.replace(config=dataclasses.replace(state.config, backup_entropy=False))
+    actor_p, target_p = _np(state.actor_params), _np(state.target_critic_params)
+    next_a, _ = _np_sample(actor_p, batch["next_obs"], key)
+    next_q = _np_critic(target_p, batch["next_obs"], next_a).min(axis=0)
+    term = np.asarray(batch["terminal"])
+    expected = np.asarray(batch["reward"]) + CFG.gamma * (1.0 - term) * next_q
+    got = np.asarray(sac.soft_target(plain, batch, key))
+    np.testing.assert_allclose(got, expected, rtol=2e-5, atol=1e-5)
+
+
 # ---- losses --------------------------------------------------------------------------------------
 
 
