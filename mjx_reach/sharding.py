@@ -12,9 +12,12 @@ data-parallel one without any change to `training.py`:
 - params, optimiser states, CURL's state, episode statistics, the global PRNG key, the buffer's
   `ptr`/`size` and the step counter are replicated.
 
-The `(G, B)` SAC batch is a gather from the split buffer (the partitioner inserts the
-collective); the loss means over it, so gradients are reduced across devices and every device
-applies the same update: the replicated params stay identical. With
+The `(G, B)` SAC batch is a gather from the split buffer: the partitioner gathers each device's
+own rows and all-reduces the `G * B` sampled rows (the buffer itself never moves), then every
+device runs the same update on the whole batch, so the replicated params stay identical. The
+update is therefore not split: the devices share env stepping, rendering and buffer memory (to
+split the update too, constrain the batch's B axis to `envs` inside the epoch; the compiler then
+all-reduces the gradients instead). With
 `jax_threefry_partitionable` (the default) random bits do not depend on the layout, so a run on
 N devices matches one on a single device up to float reduction order.
 """
