@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 import textwrap
@@ -29,7 +30,7 @@ EPOCHS = 3
 
 SCRIPT = textwrap.dedent(
     """
-    import json, sys, tempfile
+    import json, re, sys, tempfile
 
     import jax
     import numpy as np
@@ -120,6 +121,12 @@ SCRIPT = textwrap.dedent(
     report["agent_max_abs_diff"] = max(diffs)
     report["buffer_not_close"] = not_close(states[2].buffer, states[1].buffer)
 
+    # Collectives of the compiled 2-device epoch: (op, result shapes) of each.
+    hlo = epochs[2].lower(states[2]).compile().as_text()
+    op = r"= (.+?) (all-gather|all-to-all|collective-permute)(?:-start)?\\("
+    report["collectives"] = [[m.group(2), m.group(1)] for m in re.finditer(op, hlo)]
+    report["buffer_steps"] = int(states[2].buffer.max_steps)
+
     # Checkpoints across device counts: saved from one layout, restored into the other's target.
     for saved, target in ((2, 1), (1, 2)):
         with tempfile.TemporaryDirectory() as tmp:
@@ -175,6 +182,20 @@ def test_two_devices_learn_the_same_params_as_one(report):
     assert report["updates_1"] > 0 and report["updates_2"] == report["updates_1"]
     assert report["agent_not_close"] == [], report["agent_max_abs_diff"]
     assert report["buffer_not_close"] == []
+
+
+def test_replay_buffer_is_never_gathered(report):
+    # Sampling gathers each device's own rows and all-reduces the (G, B) batch; an all-gather of
+    # a (T, ...) buffer leaf would copy the whole replay memory to every device at every update.
+    # Only the bool validity mask (T, E) may be gathered (for the flat inverse-CDF sampling).
+    steps = report["buffer_steps"]
+    assert any(f"pred[{steps}," in shapes for _, shapes in report["collectives"]), "parser broken"
+    big = [
+        (op, shapes)
+        for op, shapes in report["collectives"]
+        if re.search(rf"\b(?!pred)\w+\[{steps},", shapes)
+    ]
+    assert not big, big
 
 
 def test_env_axis_is_split_and_learner_replicated(report):
