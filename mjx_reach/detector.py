@@ -22,6 +22,12 @@ than `min_pixels` pixels (hidden or out of view) is marked invalid, never invent
 `python -m mjx_reach.detector train --steps N --batch-size B --out DIR` trains one, saves an
 Orbax checkpoint in DIR/checkpoints and reports AP@0.5 per class and the ball-centre error on
 held-out frames; `load_detector(DIR)` reads it back.
+
+Measured on a 2-core CPU (batch 32, lr 3e-3 with cosine decay, 1024 held-out nominal frames):
+alpha 1.0, 2000 steps (268 s): AP@0.5 head 0.853, ball 0.954, median ball-centre error 0.18 px;
+alpha 0.5, 3000 steps (383 s): head 0.764, ball 0.956, 0.19 px. The misses are mostly partial
+views of a few pixels (boxes under ~15 px^2). The targets (AP >= 0.95 for both, <= 1 px) are
+for a longer GPU run, e.g. `--steps 20000 --batch-size 256`.
 """
 
 from __future__ import annotations
