@@ -53,7 +53,7 @@ from flax import struct
 from mujoco import mjx
 
 from mjx_reach import render
-from mjx_reach.env import ARM_JOINTS, EnvConfig, load_model
+from mjx_reach.env import ARM_JOINTS, EnvConfig, load_model, posed_data
 
 NUM_CLASSES = 3
 """0 background, 1 head, 2 ball."""
@@ -667,15 +667,10 @@ def render_batch(
     """
     sim = _sim(cfg.image_size)
     n = arm_qpos.shape[0]
-    base = mjx.make_data(sim.mjx_model)
     qpos0 = jnp.asarray(sim.mj_model.qpos0, jnp.float32)
-
-    def pose(q, b):
-        d = base.replace(qpos=qpos0.at[sim.qpos_adr].set(q))
-        d = d.replace(mocap_pos=d.mocap_pos.at[sim.mocap].set(b))
-        return mjx.camlight(sim.mjx_model, mjx.kinematics(sim.mjx_model, d))
-
-    data = jax.vmap(pose)(arm_qpos, ball_pos)
+    data = jax.vmap(
+        lambda q, b: posed_data(sim.mjx_model, sim.mocap, qpos0.at[sim.qpos_adr].set(q), b)
+    )(arm_qpos, ball_pos)
     scene = sim.scene
     if key is None or cfg.colour_jitter <= 0:
         jitter = jnp.ones((n, 3 + scene.colour.shape[0]), jnp.float32)

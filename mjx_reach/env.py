@@ -176,10 +176,8 @@ class ReachEnv:
             minval=jnp.asarray(cfg.target_low, jnp.float32),
             maxval=jnp.asarray(cfg.target_high, jnp.float32),
         )
-        data = mjx.make_data(self.mjx_model).replace(qpos=qpos)
-        data = data.replace(mocap_pos=data.mocap_pos.at[self._target_mocap].set(target))
         # Positions only: `mjx.step` runs the full forward pass itself before integrating.
-        data = mjx.camlight(self.mjx_model, mjx.kinematics(self.mjx_model, data))
+        data = posed_data(self.mjx_model, self._target_mocap, qpos, target)
         distance = self._distance(data, target)
         zero = jnp.zeros((), jnp.float32)
         metrics = {
@@ -294,6 +292,14 @@ class ReachEnv:
         return jnp.clip(velocity, jnp.minimum(low, 0.0), jnp.maximum(high, 0.0))
 
 
+def posed_data(mjx_model: mjx.Model, mocap: int, qpos: jax.Array, ball: jax.Array) -> mjx.Data:
+    """One scene's `mjx.Data` at joint angles `qpos` (nq,) with mocap body `mocap` (the ball) at
+    `ball` (3,): positions and cameras computed (`kinematics` + `camlight`), no dynamics."""
+    data = mjx.make_data(mjx_model)
+    data = data.replace(qpos=qpos, mocap_pos=data.mocap_pos.at[mocap].set(ball))
+    return mjx.camlight(mjx_model, mjx.kinematics(mjx_model, data))
+
+
 def make_pose_sampler(
     mj_model: mujoco.MjModel,
     ball_low: tuple[float, float, float],
@@ -316,13 +322,7 @@ def make_pose_sampler(
         ball = jax.random.uniform(
             ball_key, (n, 3), minval=jnp.asarray(ball_low), maxval=jnp.asarray(ball_high)
         )
-
-        def one(q: jax.Array, b: jax.Array) -> mjx.Data:
-            d = mjx.make_data(mx)
-            d = d.replace(qpos=q, mocap_pos=d.mocap_pos.at[mocap].set(b))
-            return mjx.camlight(mx, mjx.kinematics(mx, d))
-
-        return jax.vmap(one)(qpos, ball)
+        return jax.vmap(lambda q, b: posed_data(mx, mocap, q, b))(qpos, ball)
 
     return jax.jit(sample, static_argnums=1)
 
