@@ -12,6 +12,7 @@ import mujoco
 import numpy as np
 import pytest
 from mujoco import mjx
+from primitives_scene import PRIMITIVES_XML
 
 from mjx_reach import render, render_pallas
 from mjx_reach.env import make_pose_sampler
@@ -130,25 +131,6 @@ def test_bounding_rectangles_cover_every_hit(mj_model, make_states):
     assert int(jnp.sum(bad)) == 0
 
 
-PRIMITIVES_XML = """
-<mujoco>
-  <visual><headlight ambient="0.3 0.3 0.3"/></visual>
-  <worldbody>
-    <light directional="true" dir="0.3 0.2 -1"/>
-    <geom name="floor" type="plane" size="3 3 0.1" rgba="0.4 0.4 0.4 1"/>
-    <geom name="sphere" type="sphere" pos="-0.5 -0.5 0.3" size="0.25" rgba="1 0 0 1"/>
-    <geom name="capsule" type="capsule" fromto="0.2 -0.7 0.2 0.7 -0.2 0.6" size="0.12"/>
-    <geom name="box" type="box" pos="0.5 0.5 0.25" euler="0.3 0.5 0.7" size="0.25 0.15 0.2"/>
-    <geom name="cylinder" type="cylinder" pos="-0.5 0.5 0.3" euler="0.8 0.2 0" size="0.2 0.25"/>
-    <geom name="ellipsoid" type="ellipsoid" pos="0 0 0.35" euler="0.4 0.9 0.1"
-          size="0.3 0.15 0.1"/>
-    <camera name="top" pos="0 -1.2 2.6" xyaxes="1 0 0 0 0.9 0.44"/>
-    <camera name="side" pos="2.2 0.3 0.7" xyaxes="-0.2 1 0 -0.1 0 1" fovy="60"/>
-  </worldbody>
-</mujoco>
-"""
-
-
 def test_all_primitive_types_and_padded_tiles():
     """Every geom type, a non-square image that the tiles do not divide (padded, then cut)."""
     m = mujoco.MjModel.from_xml_string(PRIMITIVES_XML)
@@ -163,7 +145,10 @@ def test_all_primitive_types_and_padded_tiles():
     got = jax.device_get(jax.jit(pr)(data))
     assert got.seg.shape == (1, 2, height, width)
     _assert_agrees(got, ref)
-    assert set(np.unique(ref.seg)) - {-1} == set(range(m.ngeom))
+    # Every drawn geom (all but the scene's hidden group-3 and transparent ones) is in view.
+    drawn = set(render.make_scene(m, width, height, cams).geom_ids)
+    assert drawn == set(range(6))
+    assert set(np.unique(ref.seg)) - {-1} == drawn
 
 
 def test_options_are_checked(mj_model):
