@@ -26,22 +26,30 @@ import numpy as np
 import tyro
 from tqdm import tqdm
 
-from mjx_reach import checkpoint, curl, evaluation, logs, sac, sharding, training
-from mjx_reach.env import EnvConfig, ReachEnv
+from mjx_reach import checkpoint, curl, detector, evaluation, logs, sac, sharding, training
+from mjx_reach.detector_obs import Detector
+from mjx_reach.env import EnvConfig, ReachEnv, VecReachEnv
 from mjx_reach.pipelines import get_pipeline
 
 CONFIG_VERSION = 1
 PIXEL_BUFFER_SIZE = 100_000  # default replay capacity of the pixel pipelines
+SPARSE_INIT_ALPHA = 0.01  # default initial temperature with --reward sparse
 
 
 @dataclasses.dataclass(frozen=True)
 class TrainArgs:
     """Train SAC on the reach task (defaults: a run that shows learning on a 2-core CPU)."""
 
-    pipeline: Literal["state", "image", "curl"] = "state"
+    pipeline: Literal["state", "image", "curl", "boxes", "pixel"] = "state"
     """Observation route: `state` = joint angles + privileged ball position; `image` = joint
     angles + both cameras through a conv net trained by the critic (paper's 3rd pipeline);
-    `curl` = the same with CURL's contrastive loss and random crops (4th pipeline)."""
+    `curl` = the same with CURL's contrastive loss and random crops (4th pipeline); `boxes` =
+    joint angles + 5 head-ball box distances of a detector run every 5 steps (1st); `pixel` =
+    joint angles + the ball's pixel (x, y) found at episode start (2nd). The last two need
+    --detector."""
+    detector: Path | None = None
+    """Trained detector of the boxes and pixel pipelines: the --out DIR of
+    `python -m mjx_reach.detector train`."""
     reward: Literal["continuous", "sparse"] = "continuous"
     """continuous: exp(-d) + 100 within the ball radius; sparse: 1 within it, else 0."""
     num_envs: int = 16
@@ -64,6 +72,12 @@ class TrainArgs:
     """Override the preset's batch size."""
     updates_per_step: int | None = None
     """Override the preset's gradient updates per env step."""
+    init_alpha: float | None = None
+    """Initial temperature alpha; default the preset's 0.2, except 0.01 for --reward sparse: its
+    reward of 1 per success is 100x smaller than the continuous bonus, and at 0.2 the entropy
+    term outweighs it for the whole run (measured in docs/RESULTS.md)."""
+    target_entropy: float | None = None
+    """Override the temperature's entropy target (default -|A| = -6)."""
     backup_entropy: bool | None = None
     """Entropy bonus in the critic target; default on, except off for --reward sparse (a sparse
     reward with termination on success cannot outweigh the bonus the agent loses by ending)."""
@@ -129,6 +143,14 @@ def build_configs(args: TrainArgs) -> tuple[training.TrainConfig, EnvConfig, sac
     for name, value in overrides.items():
         if value < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
+    if args.init_alpha is not None:
+        if not args.init_alpha > 0:
+            raise ValueError(f"--init-alpha must be > 0, got {args.init_alpha}")
+        overrides["init_alpha"] = args.init_alpha
+    elif args.reward == "sparse":
+        overrides["init_alpha"] = SPARSE_INIT_ALPHA
+    if args.target_entropy is not None:
+        overrides["target_entropy"] = args.target_entropy
     overrides["backup_entropy"] = (
         args.reward != "sparse" if args.backup_entropy is None else args.backup_entropy
     )
@@ -149,6 +171,8 @@ def build_configs(args: TrainArgs) -> tuple[training.TrainConfig, EnvConfig, sac
         demo_mode=args.demo_mode,
         demo_fraction=args.demo_fraction,
         seed=args.seed,
+        # Absolute, so `train.py eval` finds it from any working directory.
+        detector=None if args.detector is None else str(args.detector.absolute()),
     )
     env_config = EnvConfig(reward=args.reward, render_backend=resolve_backend(args.render_backend))
     if args.pipeline == "curl":
@@ -197,13 +221,23 @@ def trainer_from_json(config: dict[str, Any]) -> training.Trainer:
             raise checkpoint.CheckpointError(f"unknown {cls.__name__} fields {sorted(unknown)}")
         return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
 
+    train_config = build(training.TrainConfig, config["train"])
     return training.Trainer(
-        config=build(training.TrainConfig, config["train"]),
+        config=train_config,
         env_config=build(EnvConfig, config["env"]),
         sac_config=build(sac.SACConfig, config["sac"]),
         # Runs saved before CURL existed carry no "curl" entry: the default is what they used.
         curl_config=build(curl.CurlConfig, config.get("curl", {})),
+        detector=load_detector(train_config),
     )
+
+
+def load_detector(config: training.TrainConfig) -> Detector | None:
+    """The frozen detector of the boxes and pixel pipelines (CheckpointError if unusable)."""
+    if get_pipeline(config.pipeline).detector_mode is None:
+        return None
+    det_config, params = detector.load_detector(config.detector)
+    return Detector(det_config, params)
 
 
 def default_logdir(args: TrainArgs) -> Path:
@@ -228,10 +262,28 @@ def train(args: TrainArgs) -> None:
         raise ValueError("--resume needs --logdir: the run directory to continue")
     # Check every flag before touching the disk: a rejected command must neither create a run
     # directory nor, with --overwrite, clear an earlier run's.
-    build_configs(args)
+    train_config, env_config, sac_config = build_configs(args)
     mesh = sharding.make_mesh(args.devices)
-    if not args.resume:  # a resumed run's num_envs is checked once its config is read
+    fresh = None  # a resumed run's trainer and sizes come from its saved config
+    if not args.resume:
         sharding.check_divisible(args.num_envs, mesh.size)
+        sharding.check_batch_divisible(sac_config.batch_size, mesh.size)
+        # The detector is read now too, so a missing one leaves no run directory behind.
+        fresh = training.Trainer(
+            train_config,
+            env_config,
+            sac_config,
+            curl_config=args.curl,
+            detector=load_detector(train_config),
+        )
+    # Traced under the mesh, so the per-env parts that XLA cannot split by itself (the Pallas
+    # renderer's custom call) run one shard per device (`env.per_env_shard`).
+    with jax.set_mesh(mesh):
+        run(args, mesh, fresh)
+
+
+def run(args: TrainArgs, mesh: jax.sharding.Mesh, fresh: training.Trainer | None) -> None:
+    """The run once every flag is checked: `fresh`'s new run, or resume; train, log, save."""
     logdir = args.logdir or default_logdir(args)
     checkpoint.prepare_run_dir(logdir, overwrite=args.overwrite, resume=args.resume)
     ckpt_dir = checkpoint.checkpoint_dir(logdir)
@@ -243,14 +295,17 @@ def train(args: TrainArgs) -> None:
                 trainer, config=dataclasses.replace(trainer.config, episodes=args.episodes)
             )
     else:
-        trainer = training.Trainer(*build_configs(args), curl_config=args.curl)
+        trainer = fresh
     cfg = trainer.config
     key = jax.random.key(cfg.seed)
     # Envs split over the mesh, learner replicated; the epoch keeps that layout.
     shapes = jax.eval_shape(trainer.init, key)
     layout = sharding.train_state_shardings(shapes, mesh, cfg.num_envs)
+    sharding.check_batch_divisible(trainer.sac_config.batch_size, mesh.size)
+    # Each gradient step's batch split over the devices too (gradients all-reduced).
+    split = sharding.batch_sharding(mesh) if mesh.size > 1 else None
     epoch_fn = jax.jit(
-        trainer.make_epoch(),
+        trainer.make_epoch(split),
         in_shardings=(layout,),
         out_shardings=(layout, sharding.replicated(mesh)),
         donate_argnums=0,
@@ -347,7 +402,7 @@ def evaluate(args: EvalArgs) -> None:
 
     env = trainer.make_env()
     num_envs = min(args.episodes, 1000)
-    run = jax.jit(evaluation.make_evaluate(env, keys, num_envs))
+    run = jax.jit(evaluation.make_evaluate(env, keys, num_envs, vec=trainer.make_vec(num_envs)))
     outputs, key = [], jax.random.key(args.seed)
     for _ in range(math.ceil(args.episodes / num_envs)):
         key, sub = jax.random.split(key)
@@ -358,8 +413,11 @@ def evaluate(args: EvalArgs) -> None:
         f"{result.episodes} episodes, mean final distance {result.mean_final_distance:.3f} m"
     )
     if args.video is not None:
-        video_env = ReachEnv(dataclasses.replace(env.config, render=True))
-        record = evaluation.make_evaluate(video_env, keys, 1, record_frames=True)
+        if trainer.pipeline.render:  # the pipeline's own env, detector wrapper included
+            video_vec = trainer.make_vec(1)
+        else:
+            video_vec = VecReachEnv(ReachEnv(dataclasses.replace(env.config, render=True)), 1)
+        record = evaluation.make_evaluate(video_vec.env, keys, 1, record_frames=True, vec=video_vec)
         frames = jax.jit(record)(agent, key)["pixels"]
         path = logs.write_video(np.asarray(frames[:, 0]), args.video)
         print(f"wrote {path}: front | wrist cameras of one episode")

@@ -17,7 +17,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable
 from importlib import resources
-from typing import Any, Literal
+from typing import Any, Literal, Protocol
 
 import jax
 import jax.numpy as jnp
@@ -28,6 +28,8 @@ from mujoco import mjx
 
 from mjx_reach import render
 
+ENV_AXIS = "envs"
+"""Mesh axis the envs are split over in a multi-device run (`sharding.py`)."""
 ARM_JOINTS = ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3")
 CAMERAS = ("front", "wrist")
 # Joint velocity limits of the UR3 (rad/s): 180 deg/s for the big joints, 360 deg/s for wrists.
@@ -341,6 +343,18 @@ def _select(pred: jax.Array, on_true: State, on_false: State) -> State:
     return jax.tree.map(pick, on_true, on_false)
 
 
+class VecEnv(Protocol):
+    """What training, demos and evaluation need of a batch of envs (`VecReachEnv` or a wrapper
+    of it such as `detector_obs.DetectorObsEnv`)."""
+
+    env: ReachEnv
+    num_envs: int
+
+    def reset(self, key: jax.Array) -> State: ...
+
+    def step(self, state: State, action: jax.Array) -> State: ...
+
+
 class VecReachEnv:
     """`num_envs` reach envs stepped together, with next-step auto-reset and batched rendering.
 
@@ -383,4 +397,29 @@ class VecReachEnv:
     def _with_pixels(self, state: State) -> State:
         if self._render is None:
             return state
-        return state.replace(obs={**state.obs, "pixels": self._render(state.data).rgb})
+
+        def draw(data: mjx.Data) -> jax.Array:
+            return self._render(data).rgb
+
+        if self.env.config.render_backend != "warp":  # Warp is built for all envs at once
+            draw = per_env_shard(draw)
+        return state.replace(obs={**state.obs, "pixels": draw(state.data)})
+
+
+def per_env_shard(fn: Callable[[Any], Any]) -> Callable[[Any], Any]:
+    """`fn` of a batch (every leaf's axis 0 is the envs), run by each device on its own envs
+    when traced under a mesh (`jax.set_mesh`) that splits axis `envs`, else called as is.
+
+    The compiler partitions plain JAX ops by itself, but not a custom call such as the Pallas
+    renderer's Triton kernel: without this it would gather every env's poses onto every device
+    and render the whole batch there.
+    """
+
+    def run(batch: Any) -> Any:
+        mesh = jax.sharding.get_abstract_mesh()
+        if mesh.empty or mesh.shape.get(ENV_AXIS, 1) == 1:
+            return fn(batch)
+        spec = jax.sharding.PartitionSpec(ENV_AXIS)
+        return jax.shard_map(fn, in_specs=spec, out_specs=spec)(batch)
+
+    return run

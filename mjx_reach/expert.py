@@ -30,7 +30,7 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
-from mjx_reach.env import ARM_JOINTS, VELOCITY_LIMITS, ReachEnv, State, VecReachEnv
+from mjx_reach.env import ARM_JOINTS, VELOCITY_LIMITS, ReachEnv, State, VecEnv, VecReachEnv
 
 
 @dataclasses.dataclass(frozen=True)
@@ -146,6 +146,7 @@ def rollout(
     num_steps: int,
     noise_scale: float | jax.Array = 0.0,
     config: ExpertConfig = ExpertConfig(),
+    vec: VecEnv | None = None,
 ) -> tuple[State, Trajectory]:
     """Record `num_steps` expert steps of `num_envs` envs (pure; `make_rollout` jits it).
 
@@ -161,12 +162,16 @@ def rollout(
         [-1, 1] (0: the deterministic expert). May be traced, so one compiled rollout serves
         every noise level.
       config: controller gains.
+      vec: the batched env to record in (`num_envs` of them); default `VecReachEnv(env,
+        num_envs)`. A wrapper that adds observations (`detector_obs.DetectorObsEnv`) goes here.
 
     Returns:
       The state after the last step (its `obs` is the next observation of the last row) and the
       `Trajectory` with leading axes (num_steps, num_envs).
     """
-    vec = VecReachEnv(env, num_envs)
+    vec = VecReachEnv(env, num_envs) if vec is None else vec
+    if vec.num_envs != num_envs:
+        raise ValueError(f"vec steps {vec.num_envs} envs, num_envs is {num_envs}")
     reset_key, noise_key = jax.random.split(key)
     act = jax.vmap(functools.partial(expert_action, env, config=config))
 

@@ -8,6 +8,9 @@ and 2 dense layers, trained by the critic loss alone. `curl` is the fourth: a 2-
 encoder to a 50-d latent trained by the critic loss and CURL's contrastive loss (`curl.py`). Both
 pixel pipelines see the joint angles (after the encoder) but never the ball position, which only
 enters the reward; their actors read a stop-gradient copy of the critic's encoder.
+`boxes` and `pixel` are the first and second: a frozen detector on the front camera
+(`detector_obs.py`) gives 5 head-ball box distances (every 5 steps) or the ball's pixel (x, y) at
+episode start, concatenated with the joint angles into an MLP's input (11 or 8 values).
 """
 
 from __future__ import annotations
@@ -36,6 +39,9 @@ class Pipeline:
     contrastive: bool = False
     """The encoder also learns CURL's contrastive loss; the trainer then builds it from its
     `CurlConfig` (`make_encoder` gives the default one) and keeps a `curl.CurlState`."""
+    detector_mode: str | None = None
+    """`boxes` or `pixel`: the env is wrapped in `detector_obs.DetectorObsEnv` (needs a trained
+    detector); None: no detector."""
 
 
 def make_image_encoder() -> networks.PixelStateEncoder:
@@ -50,6 +56,18 @@ def make_image_encoder() -> networks.PixelStateEncoder:
             filters=(32, 32), strides=(2, 2), hidden_sizes=(256,), features=50
         ),
         keys=("joints",),
+    )
+
+
+def detector_pipeline(mode: str, key: str) -> Pipeline:
+    """A detector pipeline: the joint angles and the detector's `key` entry, concatenated."""
+    keys = ("joints", key)
+    return Pipeline(
+        name=mode,
+        obs_keys=keys,
+        render=True,
+        make_encoder=lambda: networks.ConcatEncoder(keys=keys),
+        detector_mode=mode,
     )
 
 
@@ -75,6 +93,8 @@ PIPELINES: dict[str, Pipeline] = {
         share_encoder=True,
         contrastive=True,
     ),
+    "boxes": detector_pipeline("boxes", "boxes"),
+    "pixel": detector_pipeline("pixel", "ball_px"),
 }
 
 

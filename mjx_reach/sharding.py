@@ -12,12 +12,11 @@ data-parallel one without any change to `training.py`:
 - params, optimiser states, CURL's state, episode statistics, the global PRNG key, the buffer's
   `ptr`/`size` and the step counter are replicated.
 
-The `(G, B)` SAC batch is a gather from the split buffer: the partitioner gathers each device's
-own rows and all-reduces the `G * B` sampled rows (the buffer itself never moves), then every
-device runs the same update on the whole batch, so the replicated params stay identical. The
-update is therefore not split: the devices share env stepping, rendering and buffer memory (to
-split the update too, constrain the batch's B axis to `envs` inside the epoch; the compiler then
-all-reduces the gradients instead). With
+The `(G, B)` SAC batch is a gather from the split buffer (the buffer itself never moves).
+`Trainer.make_epoch(batch_sharding(mesh))` then splits every gradient step's B rows over the
+devices: each runs the networks on `B / num_devices` rows and the compiler all-reduces the
+gradients, so the replicated params stay identical. Without it, every device would run the
+whole update (replicated compute; only env stepping, rendering and buffer memory shared). With
 `jax_threefry_partitionable` (the default) random bits do not depend on the layout, so a run on
 N devices matches one on a single device up to float reduction order.
 """
@@ -32,9 +31,9 @@ import numpy as np
 from jax.sharding import AxisType, Mesh, NamedSharding, PartitionSpec
 
 from mjx_reach import replay
+from mjx_reach.env import ENV_AXIS
 from mjx_reach.training import TrainState
 
-ENV_AXIS = "envs"
 T = TypeVar("T")
 
 
@@ -67,18 +66,34 @@ def make_mesh(num_devices: int | None = None, devices: Sequence[jax.Device] | No
 
 def check_divisible(num_envs: int, num_devices: int) -> None:
     """Raise a ValueError naming both numbers unless the envs split evenly over the devices."""
-    if num_envs % num_devices:
-        up = -(-num_envs // num_devices) * num_devices
+    _check_split(num_envs, num_devices, "num_envs", "steps the same number of envs")
+
+
+def check_batch_divisible(batch_size: int, num_devices: int) -> None:
+    """Raise a ValueError naming both numbers unless the batch splits evenly over the devices."""
+    _check_split(batch_size, num_devices, "batch_size", "takes the same share of each batch")
+
+
+def _check_split(count: int, num_devices: int, name: str, why: str) -> None:
+    if count % num_devices:
+        up = -(-count // num_devices) * num_devices
+        flag = "--" + name.replace("_", "-")
         raise ValueError(
-            f"num_envs {num_envs} is not divisible by the {num_devices} devices: every device "
-            f"steps the same number of envs. Fix: pass --num-envs {up} (a multiple of "
-            f"{num_devices}), or --devices a divisor of {num_envs}."
+            f"{name} {count} is not divisible by the {num_devices} devices: every device {why}. "
+            f"Fix: pass {flag} {up} (a multiple of {num_devices}), or --devices a divisor of "
+            f"{count}."
         )
 
 
 def replicated(mesh: Mesh) -> NamedSharding:
     """Every device holds the whole array (params, scalars, metrics)."""
     return NamedSharding(mesh, PartitionSpec())
+
+
+def batch_sharding(mesh: Mesh) -> NamedSharding:
+    """SAC's `(G, B, ...)` batches split along B: each device takes `B / num_devices` rows of
+    every gradient step, and the compiled update all-reduces the gradients."""
+    return NamedSharding(mesh, PartitionSpec(None, ENV_AXIS))
 
 
 def train_state_shardings(state: TrainState, mesh: Mesh, num_envs: int) -> TrainState:

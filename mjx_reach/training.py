@@ -25,6 +25,8 @@ import jax.numpy as jnp
 from flax import struct
 
 from mjx_reach import curl, expert, replay, sac
+from mjx_reach.detector import TRAIN_HINT
+from mjx_reach.detector_obs import Detector, DetectorObsEnv
 from mjx_reach.env import EnvConfig, ReachEnv, State, VecReachEnv
 from mjx_reach.pipelines import Pipeline, get_pipeline
 
@@ -35,8 +37,11 @@ class TrainConfig:
 
     pipeline: str = "state"
     """Observation route into SAC: `state` (joints + privileged ball position), `image` (joints +
-    both cameras, conv encoder trained by the critic) or `curl` (the same + CURL's contrastive
-    loss)."""
+    both cameras, conv encoder trained by the critic), `curl` (the same + CURL's contrastive
+    loss), `boxes` or `pixel` (joints + a frozen detector's head-ball distances or ball pixel)."""
+    detector: str | None = None
+    """Directory of the trained detector (`python -m mjx_reach.detector train --out DIR`) that
+    the `boxes` and `pixel` pipelines load; unused by the others."""
     num_envs: int = 16
     """Envs stepped together."""
     episodes: int = 1_000
@@ -66,6 +71,11 @@ class TrainConfig:
             raise ValueError(f"demo_mode must be 'prefill' or 'separate', got {self.demo_mode!r}")
         if not 0.0 < self.demo_fraction < 1.0:
             raise ValueError(f"demo_fraction must be in (0, 1), got {self.demo_fraction}")
+        if get_pipeline(self.pipeline).detector_mode and not self.detector:
+            raise ValueError(
+                f"the {self.pipeline} pipeline needs a trained detector: pass --detector DIR "
+                f"(train one with `{TRAIN_HINT}`)"
+            )
 
     @property
     def demo_envs(self) -> int:
@@ -138,6 +148,16 @@ class Trainer:
     sac_config: sac.SACConfig
     curl_config: curl.CurlConfig = curl.CurlConfig()
     """Encoder, crops and contrastive step of the curl pipeline (ignored by the others)."""
+    detector: Detector | None = dataclasses.field(default=None, compare=False)
+    """The trained detector of the `boxes` and `pixel` pipelines (loaded from
+    `config.detector`), frozen; None for the others."""
+
+    def __post_init__(self) -> None:
+        if self.pipeline.detector_mode and self.detector is None:
+            raise ValueError(
+                f"the {self.config.pipeline} pipeline needs its detector: load it from "
+                f"{self.config.detector} with `detector.load_detector`"
+            )
 
     @property
     def pipeline(self) -> Pipeline:
@@ -146,11 +166,18 @@ class Trainer:
     def make_env(self) -> ReachEnv:
         return ReachEnv(dataclasses.replace(self.env_config, render=self.pipeline.render))
 
+    def make_vec(self, num_envs: int) -> VecReachEnv | DetectorObsEnv:
+        """`num_envs` batched envs, wrapped with the detector for the detector pipelines."""
+        vec = VecReachEnv(self.make_env(), num_envs)
+        if self.pipeline.detector_mode is None:
+            return vec
+        return DetectorObsEnv(vec, self.pipeline.detector_mode, self.detector)
+
     def init(self, key: jax.Array) -> TrainState:
         """Fresh run: envs reset, agent initialised, demos (if any) recorded into the buffers."""
         cfg, pipe = self.config, self.pipeline
-        env = self.make_env()
-        vec = VecReachEnv(env, cfg.num_envs)
+        vec = self.make_vec(cfg.num_envs)
+        env = vec.env
         env_key, agent_key, demo_key, key = jax.random.split(key, 4)
         env_state = vec.reset(env_key)
         obs = _select(env_state.obs, pipe.obs_keys)
@@ -174,7 +201,13 @@ class Trainer:
         buffer = replay.init(example, self.sac_config.buffer_size)
         demo_buffer = None
         if cfg.demos:
-            _, trajectory = expert.rollout(env, demo_key, cfg.demo_envs, env.config.episode_length)
+            _, trajectory = expert.rollout(
+                env,
+                demo_key,
+                cfg.demo_envs,
+                env.config.episode_length,
+                vec=self.make_vec(cfg.demo_envs),
+            )
             steps = replay.steps_from_trajectory(trajectory, pipe.obs_keys)
             if cfg.demo_mode == "separate":
                 capacity = cfg.demo_envs * env.config.episode_length
@@ -199,11 +232,17 @@ class Trainer:
             aux=aux,
         )
 
-    def make_epoch(self) -> Callable[[TrainState], tuple[TrainState, dict[str, jax.Array]]]:
-        """`epoch(state) -> (state, metrics)`: `steps_per_epoch` collect + update steps (pure)."""
+    def make_epoch(
+        self, batch_sharding: jax.sharding.Sharding | None = None
+    ) -> Callable[[TrainState], tuple[TrainState, dict[str, jax.Array]]]:
+        """`epoch(state) -> (state, metrics)`: `steps_per_epoch` collect + update steps (pure).
+
+        `batch_sharding` (of every `(G, B, ...)` batch leaf, e.g. B split over the devices'
+        `envs` axis, `sharding.batch_sharding`) splits each gradient step's batch over devices:
+        the compiler then all-reduces the gradients. None leaves the layout to the compiler.
+        """
         cfg, pipe, sac_cfg = self.config, self.pipeline, self.sac_config
-        env = self.make_env()
-        vec = VecReachEnv(env, cfg.num_envs)
+        vec = self.make_vec(cfg.num_envs)
         shape = (sac_cfg.updates_per_step, sac_cfg.batch_size)
 
         def sample(state: TrainState, key: jax.Array):
@@ -216,6 +255,8 @@ class Trainer:
         def learn(state: TrainState, key: jax.Array):
             batch_key, update_key = jax.random.split(key)
             batch = sample(state, batch_key)
+            if batch_sharding is not None:
+                batch = jax.lax.with_sharding_constraint(batch, batch_sharding)
             if state.aux is not None:  # CURL: crops + SAC + contrastive step, interleaved
                 return curl.update(state.agent, state.aux, batch, update_key)
             agent, metrics = sac.update(state.agent, batch, update_key)

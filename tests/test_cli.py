@@ -94,6 +94,12 @@ def _broken_copy(run: Path, dest: Path) -> tuple[Path, Path]:
         (["--steps-per-epoch", "0"], ["steps-per-epoch", "0"]),
         (["--checkpoint-every", "-1"], ["--checkpoint-every", "-1"]),
         (["--keep-checkpoints", "0"], ["--keep-checkpoints", "0"]),
+        (["--init-alpha", "0"], ["--init-alpha", "0"]),
+        (["--pipeline", "boxes"], ["boxes", "--detector DIR", "python -m mjx_reach.detector"]),
+        (
+            ["--pipeline", "pixel", "--detector", "no_detector_here"],
+            ["no_detector_here", "python -m mjx_reach.detector train"],
+        ),
     ],
 )
 def test_train_rejects_bad_values(capsys, tmp_path, flags, words):

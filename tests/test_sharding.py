@@ -1,5 +1,6 @@
 """Data-parallel training over the `envs` mesh axis: same learning on 2 devices as on 1, a split env
-axis, checkpoints that move between device counts, and a clear error for uneven splits.
+axis and update batch, checkpoints that move between device counts, and clear errors for uneven
+splits.
 
 JAX fixes the CPU device count when it starts, so the 2-device checks run once, in a subprocess
 with `--xla_force_host_platform_device_count=2`, and report back as JSON; the tests below read
@@ -36,7 +37,7 @@ SCRIPT = textwrap.dedent(
     import numpy as np
 
     from mjx_reach import checkpoint, sac, sharding, training
-    from mjx_reach.env import EnvConfig
+    from mjx_reach.env import EnvConfig, ReachEnv, VecReachEnv
 
     RTOL, ATOL, EPOCHS = {rtol}, {atol}, {epochs}
     FAST_COMPILE = {{"xla_backend_optimization_level": 0}}
@@ -53,7 +54,8 @@ SCRIPT = textwrap.dedent(
     )
     key = jax.random.key(0)
     abstract = jax.eval_shape(trainer.init, key)
-    epoch = trainer.make_epoch()
+    # Replicated update on 1 device; on 2, every gradient step's batch split over them.
+    plain_epoch = trainer.make_epoch()
     report = {{"device_count": jax.device_count()}}
     compiles = []  # XLA compilations of anything, as jax.monitoring reports them
     jax.monitoring.register_event_duration_secs_listener(
@@ -96,6 +98,7 @@ SCRIPT = textwrap.dedent(
         mesh = sharding.make_mesh(n)
         s = sharding.train_state_shardings(abstract, mesh, NUM_ENVS)
         init = jax.jit(trainer.init, out_shardings=s, compiler_options=FAST_COMPILE)
+        epoch = plain_epoch if n == 1 else trainer.make_epoch(sharding.batch_sharding(mesh))
         ep = jax.jit(
             epoch,
             in_shardings=(s,),
@@ -123,8 +126,12 @@ SCRIPT = textwrap.dedent(
 
     # Collectives of the compiled 2-device epoch: (op, result shapes) of each.
     hlo = epochs[2].lower(states[2]).compile().as_text()
-    op = r"= (.+?) (all-gather|all-to-all|collective-permute)(?:-start)?\\("
+    op = r"= (.+?) (all-gather|all-to-all|collective-permute|all-reduce)(?:-start)?\\("
     report["collectives"] = [[m.group(2), m.group(1)] for m in re.finditer(op, hlo)]
+    # The critic's first layer (32 wide) on this device's rows: B/2 = 8 when split, else 16.
+    report["critic_dot_rows"] = sorted(
+        {{int(m.group(1)) for m in re.finditer(r"f32\[(\d+),32\]\S* dot\(", hlo)}}
+    )
     report["buffer_steps"] = int(states[2].buffer.max_steps)
 
     # Checkpoints across device counts: saved from one layout, restored into the other's target.
@@ -145,6 +152,18 @@ SCRIPT = textwrap.dedent(
         restored, metrics = epochs[target](restored)
         report[name]["compiles"] = len(compiles) - before
         report[name]["finite"] = all(bool(np.isfinite(m)) for m in jax.device_get(metrics).values())
+
+    # Rendering runs per device on its own envs under the mesh (`env.per_env_shard`), the same
+    # frames as on one device.
+    vec = VecReachEnv(ReachEnv(EnvConfig(render=True, image_size=16)), NUM_ENVS)
+    plain = jax.jit(vec.reset)(key).obs["pixels"]
+    jaxpr = str(jax.make_jaxpr(vec.reset)(key))
+    report["render_shard_maps_without_mesh"] = jaxpr.count("shard_map")
+    with jax.set_mesh(meshes[2]):
+        report["render_shard_maps"] = str(jax.make_jaxpr(vec.reset)(key)).count("shard_map")
+        split = jax.jit(vec.reset)(key).obs["pixels"]
+    report["render_equal"] = bool(np.array_equal(np.asarray(plain), np.asarray(split)))
+    report["render_devices"] = split.sharding.num_devices
 
     uneven = training.Trainer(training.TrainConfig(num_envs=3, steps_per_epoch=10), ENV, SAC)
     try:
@@ -198,6 +217,15 @@ def test_replay_buffer_is_never_gathered(report):
     assert not big, big
 
 
+def test_update_is_split_over_devices_and_gradients_all_reduced(report):
+    # Each device runs the 32-wide layers on its 8 of the 16 batch rows, never on all 16 ...
+    rows = report["critic_dot_rows"]
+    assert 8 in rows and 16 not in rows, rows
+    # ... and the compiler sums the twin critic's gradients (leaves (2, 32, 32)) over devices.
+    reduced = [shapes for op, shapes in report["collectives"] if op == "all-reduce"]
+    assert any("f32[2,32,32]" in shapes for shapes in reduced), reduced
+
+
 def test_env_axis_is_split_and_learner_replicated(report):
     one, two = report["layout_1"], report["layout_2"]
     assert one["qpos_devices"] == 1 and one["qpos_shards"][0][0] == 4
@@ -222,6 +250,13 @@ def test_checkpoint_moves_between_device_counts(report, name):
     assert restored["compiles"] == 0, "the restored layout made the epoch compile again"
 
 
+def test_rendering_is_split_per_device_under_the_mesh(report):
+    assert report["render_shard_maps_without_mesh"] == 0
+    assert report["render_shard_maps"] == 1
+    assert report["render_devices"] == 2
+    assert report["render_equal"]
+
+
 def test_uneven_split_names_both_numbers(report):
     message = report["uneven_error"]
     assert message is not None
@@ -232,6 +267,9 @@ def test_check_divisible_and_mesh_size_errors():
     sharding.check_divisible(8, 4)
     with pytest.raises(ValueError, match=r"num_envs 6 is not divisible by the 4 devices"):
         sharding.check_divisible(6, 4)
+    sharding.check_batch_divisible(512, 4)
+    with pytest.raises(ValueError, match=r"batch_size 6 .* 4 devices.*--batch-size 8"):
+        sharding.check_batch_divisible(6, 4)
     with pytest.raises(ValueError, match="--devices between 1 and"):
         sharding.make_mesh(jax.device_count() + 1)
     with pytest.raises(ValueError, match="--devices between 1 and"):

@@ -1,0 +1,159 @@
+"""The detector pipelines (`boxes`, `pixel`): the FIFO rule, observation shapes, skipped misses,
+and a tiny training run of each through `Trainer` with a frozen (untrained) detector.
+
+32x32 frames and a 0.25-width detector keep the CPU compiles small; what is checked is the
+plumbing (shapes, when detections are pushed or held), not detection quality (test_detector.py).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mjx_reach import detector, detector_obs, sac, training
+from mjx_reach.detector_obs import DETECT_EVERY, HISTORY, Detector, DetectorObsEnv
+from mjx_reach.env import EnvConfig, ReachEnv, VecReachEnv
+
+FAST_COMPILE = {"xla_backend_optimization_level": 0}
+SIZE = 32
+NUM_ENVS = 2
+DET_CONFIG = detector.DetectorConfig(image_size=SIZE, width_mult=0.25)
+ENV_CONFIG = EnvConfig(image_size=SIZE, episode_length=12, render=True)
+
+
+@pytest.fixture(scope="module")
+def untrained() -> Detector:
+    """Fresh detector weights: every box scores ~0.005 for head and ball, so nothing is found."""
+    return Detector(DET_CONFIG, detector.init_params(DET_CONFIG, jax.random.key(0)))
+
+
+def test_push_distances_skips_misses_and_restarts_episodes():
+    history = jnp.asarray([[1.0, 2, 3, 4, 5]] * 4)
+    distance = jnp.asarray([9.0, 9.0, 7.0, 7.0])
+    push = jnp.asarray([True, False, True, False])
+    new_episode = jnp.asarray([False, False, True, True])
+    out = np.asarray(detector_obs.push_distances(history, distance, push, new_episode))
+    np.testing.assert_array_equal(out[0], [2, 3, 4, 5, 9])  # pushed, newest last
+    np.testing.assert_array_equal(out[1], [1, 2, 3, 4, 5])  # a miss pushes nothing
+    np.testing.assert_array_equal(out[2], [7] * HISTORY)  # new episode: filled with the first
+    np.testing.assert_array_equal(out[3], [0] * HISTORY)  # new episode, first detection missed
+
+
+class FakeDetect:
+    """Stands in for `make_detect`: env 0 always finds both objects, env 1 never does; the boxes
+    move with the frame (their centres follow its mean brightness), so pushes are visible."""
+
+    def __call__(self, params, frames):
+        e = frames.shape[0]
+        level = jnp.mean(frames.astype(jnp.float32), axis=(1, 2, 3)) / 255.0  # (E,)
+        head = jnp.stack([level, level, level + 0.1, level + 0.1], -1) * 0.5
+        ball = jnp.full((e, 4), 0.4).at[:, 2:].set(0.5)
+        best = jnp.stack([head, ball], axis=1)  # (E, 2, 4)
+        found = jnp.broadcast_to((jnp.arange(e) == 0)[:, None], (e, 2))
+        return detector.Detections(
+            boxes=best[:, :, None],
+            scores=found[:, :, None].astype(jnp.float32),
+            valid=found[:, :, None],
+            best_box=best,
+            best_score=found.astype(jnp.float32),
+            found=found,
+        )
+
+
+def _rollout(wrapped: DetectorObsEnv, steps: int):
+    """Observations and step counters of `steps` steps with constant actions, jitted once."""
+
+    def run(key):
+        def body(state, _):
+            nxt = wrapped.step(state, jnp.full((wrapped.num_envs, 6), 0.7))
+            return nxt, (nxt.obs[wrapped.key], nxt.info["step"], nxt.info["reset_step"])
+
+        first = wrapped.reset(key)
+        _, rows = jax.lax.scan(body, first, None, length=steps)
+        return first.obs[wrapped.key], rows
+
+    return jax.device_get(jax.jit(run, compiler_options=FAST_COMPILE)(jax.random.key(1)))
+
+
+@pytest.fixture(scope="module")
+def vec() -> VecReachEnv:
+    return VecReachEnv(ReachEnv(ENV_CONFIG), NUM_ENVS)
+
+
+def test_boxes_pushes_every_fifth_step_and_skips_missing_detections(vec, untrained):
+    wrapped = DetectorObsEnv(vec, "boxes", untrained)
+    wrapped._detect = FakeDetect()
+    first, (obs, step, _) = _rollout(wrapped, 11)
+    assert first.shape == (NUM_ENVS, HISTORY) and obs.shape == (11, NUM_ENVS, HISTORY)
+    np.testing.assert_array_equal(obs[:, 1], 0.0)  # env 1 never detects: nothing pushed
+    assert np.all(first[0] == first[0, 0]) and first[0, 0] > 0  # filled with the first reading
+    history = np.concatenate([first[None, 0], obs[:, 0]])  # env 0, steps 0..11
+    steps = np.concatenate([[0], step[:, 0]])
+    for t in range(1, len(steps)):
+        if steps[t] % DETECT_EVERY == 0:  # pushed: shifted by one, new value last
+            np.testing.assert_array_equal(history[t, :-1], history[t - 1, 1:])
+        else:
+            np.testing.assert_array_equal(history[t], history[t - 1])
+    assert len(np.unique(history[:, -1])) == 3  # the readings of steps 0, 5 and 10
+
+
+def test_pixel_holds_the_first_frames_ball_for_the_episode(vec, untrained):
+    wrapped = DetectorObsEnv(vec, "pixel", untrained)
+    first, (obs, _, reset_step) = _rollout(wrapped, 16)  # past the 12-step episode
+    assert first.shape == (NUM_ENVS, 2) and np.all((first >= 0) & (first <= 1))
+    assert not reset_step[:12].any() and reset_step[12].all()  # the second episode starts
+    np.testing.assert_array_equal(obs[:12], np.broadcast_to(first, (12, NUM_ENVS, 2)))
+    np.testing.assert_array_equal(obs[12:], np.broadcast_to(obs[12], (4, NUM_ENVS, 2)))
+
+
+def test_wrapper_checks_its_inputs(untrained):
+    no_render = VecReachEnv(ReachEnv(dataclasses.replace(ENV_CONFIG, render=False)), 2)
+    with pytest.raises(ValueError, match="render"):
+        DetectorObsEnv(no_render, "boxes", untrained)
+    other_size = VecReachEnv(ReachEnv(dataclasses.replace(ENV_CONFIG, image_size=16)), 2)
+    with pytest.raises(ValueError, match="32px"):
+        DetectorObsEnv(other_size, "pixel", untrained)
+
+
+def test_detector_pipelines_need_a_detector():
+    with pytest.raises(ValueError, match="--detector DIR"):
+        training.TrainConfig(pipeline="boxes")
+    config = training.TrainConfig(pipeline="pixel", detector="/some/dir")
+    with pytest.raises(ValueError, match="detector"):
+        training.Trainer(config, ENV_CONFIG, sac.SACConfig())
+
+
+SAC_CONFIG = sac.SACConfig(
+    batch_size=8,
+    updates_per_step=1,
+    actor_hidden=(16,),
+    critic_hidden=(16,),
+    buffer_size=200,
+    min_replay_size=8,
+)
+
+
+def test_tiny_boxes_run_with_demos(untrained):
+    # One run (the boxes pipeline, the one with memory): the pixel pipeline differs only in the
+    # wrapper's mode, checked above. About a minute of CPU compile.
+    pipeline, width = "boxes", HISTORY
+    config = training.TrainConfig(
+        pipeline=pipeline, detector="unused", num_envs=NUM_ENVS, steps_per_epoch=6, demos=2
+    )
+    trainer = training.Trainer(config, ENV_CONFIG, SAC_CONFIG, detector=untrained)
+    state = jax.jit(trainer.init)(jax.random.key(0))
+    epoch = jax.jit(trainer.make_epoch(), compiler_options=FAST_COMPILE)
+    state, metrics = epoch(state)
+    key = detector_obs.OBS_KEY[pipeline]
+    stored = state.buffer.data["obs"]
+    assert set(stored) == {"joints", key}  # no frames and no ball position in the buffer
+    assert stored[key].shape[1:] == (NUM_ENVS, width)
+    assert state.env.obs[key].shape == (NUM_ENVS, width)
+    metrics = jax.device_get(metrics)
+    assert metrics["train/updating"] > 0
+    for name in ("train/critic_loss", "train/actor_loss"):
+        assert np.isfinite(metrics[name]), name
