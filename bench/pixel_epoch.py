@@ -1,0 +1,99 @@
+"""Where the time of a pixel pipeline's jitted epoch goes: physics, rendering, encoders, SAC.
+
+Four epochs of the same size are compiled and timed, each as `train.py` runs it (one
+`lax.scan` of collect + update steps from a warm replay buffer):
+
+    A  state pipeline, collect only      physics (+ a tiny actor)
+    B  pixel pipeline, collect only      + rendering both cameras (+ the actor's encoder)
+    C  state pipeline, collect + update  + SAC's MLP updates
+    D  pixel pipeline, collect + update  + the encoders in every update (and CURL's step)
+
+so physics = A, rendering = B - A, SAC = C - A, encoders = D - B - (C - A), and D is the
+epoch's env steps/s and updates/s. Collect-only epochs keep `min_replay_size` out of reach.
+
+    python bench/pixel_epoch.py --pipeline curl --num-envs 64      # GPU
+    python bench/pixel_epoch.py --pipeline image --num-envs 4 --batch-size 16 \
+        --updates-per-step 2 --steps 10 --image-size 16           # a CPU check of the script
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+
+import jax
+
+from mjx_reach import curl, sac, training
+from mjx_reach.env import EnvConfig
+
+
+def time_epoch(trainer: training.Trainer, repeats: int) -> float:
+    """Best wall seconds of one jitted epoch (after a compile + warm-up epoch)."""
+    state = jax.jit(trainer.init)(jax.random.key(0))
+    epoch = jax.jit(trainer.make_epoch(), donate_argnums=0)
+    state, _ = jax.block_until_ready(epoch(state))
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        state, _ = jax.block_until_ready(epoch(state))
+        best = min(best, time.perf_counter() - start)
+    return best
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--pipeline", choices=("image", "curl"), default="curl")
+    parser.add_argument("--num-envs", type=int, default=64)
+    parser.add_argument("--batch-size", type=int, default=512)
+    parser.add_argument("--updates-per-step", type=int, default=16)
+    parser.add_argument("--steps", type=int, default=100, help="env steps per epoch")
+    parser.add_argument("--image-size", type=int, default=64)
+    parser.add_argument("--render-backend", choices=("jax", "pallas"), default=None)
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args()
+    backend = args.render_backend or ("pallas" if jax.default_backend() == "gpu" else "jax")
+    env_config = EnvConfig(image_size=args.image_size, render_backend=backend)
+    sac_config = sac.SACConfig(
+        batch_size=args.batch_size,
+        updates_per_step=args.updates_per_step,
+        buffer_size=max(100_000, 4 * args.steps * args.num_envs),
+        min_replay_size=args.steps * args.num_envs,  # warm after the compile epoch
+    )
+    cold = dataclasses.replace(sac_config, min_replay_size=10**9)  # never updates
+
+    def trainer(pipeline: str, config: sac.SACConfig) -> training.Trainer:
+        train_config = training.TrainConfig(
+            pipeline=pipeline, num_envs=args.num_envs, steps_per_epoch=args.steps
+        )
+        return training.Trainer(train_config, env_config, config, curl.CurlConfig())
+
+    t = {
+        "A": time_epoch(trainer("state", cold), args.repeats),
+        "B": time_epoch(trainer(args.pipeline, cold), args.repeats),
+        "C": time_epoch(trainer("state", sac_config), args.repeats),
+        "D": time_epoch(trainer(args.pipeline, sac_config), args.repeats),
+    }
+    parts = {
+        "physics": t["A"],
+        "rendering": t["B"] - t["A"],
+        "SAC (MLP updates)": t["C"] - t["A"],
+        "encoders in the updates": t["D"] - t["B"] - (t["C"] - t["A"]),
+    }
+    steps = args.steps * args.num_envs
+    updates = args.steps * args.updates_per_step
+    device = jax.devices()[0]
+    print(
+        f"{args.pipeline} epoch on {device.platform} ({device.device_kind}): {args.num_envs} "
+        f"envs x {args.steps} steps, {args.updates_per_step} updates of batch {args.batch_size} "
+        f"per step, {args.image_size}px frames, {backend} renderer"
+    )
+    rate = f"{steps / t['D']:,.0f} env steps/s, {updates / t['D']:,.0f} updates/s"
+    print(f"  epoch: {t['D']:.3f} s = {rate}")
+    for name, seconds in parts.items():
+        print(f"  {name:<24} {seconds:8.3f} s  {100 * seconds / t['D']:5.1f}%")
+    print("  (epochs: " + ", ".join(f"{k} {v:.3f} s" for k, v in t.items()) + ")")
+
+
+if __name__ == "__main__":
+    main()
