@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jit_count import CountingJit
 
 from mjx_reach import checkpoint, curl, evaluation, networks, sac, training
 from mjx_reach.env import EnvConfig
@@ -291,22 +292,6 @@ def test_contrastive_loss_falls_on_a_fixed_batch(agent_and_curl):
 
 
 # --- tiny training runs --------------------------------------------------------------------------
-
-
-class CountingJit:
-    """`jax.jit(fn, **kwargs)` counting its traces (the Python body runs only when traced)."""
-
-    def __init__(self, fn: Callable, **kwargs: Any):
-        self.traces = 0
-
-        def counted(*args):
-            self.traces += 1
-            return fn(*args)
-
-        self._jitted = jax.jit(counted, **kwargs)
-
-    def __call__(self, *args):
-        return self._jitted(*args)
 
 
 @dataclasses.dataclass

@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jit_count import CountingJit
 
 from mjx_reach import checkpoint, replay, sac, training
 from mjx_reach.env import EnvConfig
@@ -57,22 +58,6 @@ PREFILL = dataclasses.replace(
 # What a checkpoint stores beside the state (JSON: tuples come back as lists).
 CONFIG_JSON = json.loads(json.dumps(dataclasses.asdict(PLAIN.config)))
 LOSS_KEYS = ("train/critic_loss", "train/actor_loss", "train/alpha_loss")
-
-
-class CountingJit:
-    """`jax.jit(fn, **jit_kwargs)` that counts its traces: the Python body runs only on a trace."""
-
-    def __init__(self, fn: Callable, **jit_kwargs: Any):
-        self.traces = 0
-
-        def counted(*args):
-            self.traces += 1
-            return fn(*args)
-
-        self._jitted = jax.jit(counted, **jit_kwargs)
-
-    def __call__(self, *args):
-        return self._jitted(*args)
 
 
 @dataclasses.dataclass
