@@ -12,9 +12,9 @@
   first frame of each episode and held for the whole episode. When the ball's best box scores
   below the threshold it is used all the same: the policy gets the detector's best guess.
 
-The wrapper's memory (the FIFO) and the detection statistics live in `state.info["detector"]`;
-they are taken out before the inner env steps (whose auto-reset rebuilds `info`) and put back
-after. The detector's parameters are closed over: frozen constants of the compiled step.
+The observation entry is the wrapper's only memory: the next step reads the FIFO (or the held
+ball position) back from `state.obs`. The detector's parameters are closed over: frozen constants
+of the compiled step.
 """
 
 from __future__ import annotations
@@ -89,7 +89,6 @@ class DetectorObsEnv:
         self.vec = vec
         self.mode = mode
         self.key = OBS_KEY[mode]
-        self._size = float(vec.env.config.image_size)
         self._params = trained.params
         self._detect = detector.make_detect(trained.config)
 
@@ -103,22 +102,15 @@ class DetectorObsEnv:
 
     def reset(self, key: jax.Array) -> State:
         """Reset all envs and detect on their first frames."""
-        state = self.vec.reset(key)
-        empty = {
-            "memory": jnp.zeros((self.num_envs, obs_size(self.mode)), jnp.float32),
-            "found": jnp.zeros((self.num_envs,), jnp.float32),
-        }
-        return self._observe(state, empty)
+        empty = jnp.zeros((self.num_envs, obs_size(self.mode)), jnp.float32)
+        return self._observe(self.vec.reset(key), empty)
 
     def step(self, state: State, action: jax.Array) -> State:
         """Step the inner env, then update the detector observation of every env."""
-        memory = state.info["detector"]
-        info = {k: v for k, v in state.info.items() if k != "detector"}
-        obs = {k: v for k, v in state.obs.items() if k != self.key}
-        inner = self.vec.step(state.replace(info=info, obs=obs), action)
-        return self._observe(inner, memory)
+        # The inner env rebuilds `obs` from its own fields, so the entry is re-added here.
+        return self._observe(self.vec.step(state, action), state.obs[self.key])
 
-    def _observe(self, state: State, memory: dict[str, jax.Array]) -> State:
+    def _observe(self, state: State, previous: jax.Array) -> State:
         new_episode = state.info["reset_step"] > 0
         if self.mode == "boxes":
             due = state.info["step"] % DETECT_EVERY == 0
@@ -129,18 +121,14 @@ class DetectorObsEnv:
             jnp.any(due), self._measure, self._skip, state.obs["pixels"][:, _FRONT]
         )
         if self.mode == "boxes":
-            history = push_distances(memory["memory"], value, due & found, new_episode)
+            current = push_distances(previous, value, due & found, new_episode)
         else:  # the episode's first frame decides, found or not
-            history = jnp.where(due[:, None], value, memory["memory"])
-        counted = {"memory": history, "found": jnp.where(due, found, memory["found"])}
-        return state.replace(
-            obs={**state.obs, self.key: history},
-            info={**state.info, "detector": counted},
-        )
+            current = jnp.where(due[:, None], value, previous)
+        return state.replace(obs={**state.obs, self.key: current})
 
     def _measure(self, frames: jax.Array) -> tuple[jax.Array, jax.Array]:
         det = self._detect(self._params, frames)
-        centres = detector.box_centers_px(det.best_box, int(self._size)) / self._size  # (E, 2, 2)
+        centres = detector.corners_to_center(det.best_box)[..., :2]  # (E, 2, 2) in [0, 1]
         if self.mode == "boxes":
             found = det.found[:, HEAD] & det.found[:, BALL]
             value = jnp.linalg.norm(centres[:, HEAD] - centres[:, BALL], axis=-1)
