@@ -102,8 +102,9 @@ class TrainArgs:
     overwrite: bool = False
     """Clear an existing run in --logdir and start over."""
     devices: int | None = None
-    """Devices to split the envs over (data parallel, learner replicated); default all visible.
-    --num-envs must be a multiple of it. A run resumes on any device count (docs/MULTI_GPU.md)."""
+    """Devices to split the envs and each update's batch over (data parallel, params
+    replicated); default all visible. --num-envs and --batch-size must be multiples of it. A
+    run resumes on any device count (docs/MULTI_GPU.md)."""
     distributed: bool = False
     """Multi-host run: call `jax.distributed.initialize()` first (coordinator, process count and
     id from the cluster's environment, e.g. SLURM, or JAX_COORDINATOR_ADDRESS,
@@ -294,14 +295,14 @@ def run(args: TrainArgs, mesh: jax.sharding.Mesh, fresh: training.Trainer | None
             trainer = dataclasses.replace(
                 trainer, config=dataclasses.replace(trainer.config, episodes=args.episodes)
             )
+        sharding.check_batch_divisible(trainer.sac_config.batch_size, mesh.size)
     else:
         trainer = fresh
     cfg = trainer.config
     key = jax.random.key(cfg.seed)
-    # Envs split over the mesh, learner replicated; the epoch keeps that layout.
+    # Envs split over the mesh, params replicated; the epoch keeps that layout.
     shapes = jax.eval_shape(trainer.init, key)
     layout = sharding.train_state_shardings(shapes, mesh, cfg.num_envs)
-    sharding.check_batch_divisible(trainer.sac_config.batch_size, mesh.size)
     # Each gradient step's batch split over the devices too (gradients all-reduced).
     split = sharding.batch_sharding(mesh) if mesh.size > 1 else None
     epoch_fn = jax.jit(
@@ -400,9 +401,9 @@ def evaluate(args: EvalArgs) -> None:
     state, _, step = checkpoint.restore(ckpt_dir, abstract, args.step)
     agent, keys = state.agent, trainer.pipeline.obs_keys
 
-    env = trainer.make_env()
     num_envs = min(args.episodes, 1000)
-    run = jax.jit(evaluation.make_evaluate(env, keys, num_envs, vec=trainer.make_vec(num_envs)))
+    vec = trainer.make_vec(num_envs)
+    run = jax.jit(evaluation.make_evaluate(vec, keys))
     outputs, key = [], jax.random.key(args.seed)
     for _ in range(math.ceil(args.episodes / num_envs)):
         key, sub = jax.random.split(key)
@@ -416,8 +417,8 @@ def evaluate(args: EvalArgs) -> None:
         if trainer.pipeline.render:  # the pipeline's own env, detector wrapper included
             video_vec = trainer.make_vec(1)
         else:
-            video_vec = VecReachEnv(ReachEnv(dataclasses.replace(env.config, render=True)), 1)
-        record = evaluation.make_evaluate(video_vec.env, keys, 1, record_frames=True, vec=video_vec)
+            video_vec = VecReachEnv(ReachEnv(dataclasses.replace(vec.env.config, render=True)), 1)
+        record = evaluation.make_evaluate(video_vec, keys, record_frames=True)
         frames = jax.jit(record)(agent, key)["pixels"]
         path = logs.write_video(np.asarray(frames[:, 0]), args.video)
         print(f"wrote {path}: front | wrist cameras of one episode")

@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 
 from mjx_reach import sac
-from mjx_reach.env import ReachEnv, VecEnv, VecReachEnv
+from mjx_reach.env import VecEnv
 
 
 @dataclasses.dataclass(frozen=True)
@@ -20,24 +20,18 @@ class EvalResult:
 
 
 def make_evaluate(
-    env: ReachEnv,
-    obs_keys: tuple[str, ...],
-    num_envs: int,
-    record_frames: bool = False,
-    vec: VecEnv | None = None,
+    vec: VecEnv, obs_keys: tuple[str, ...], record_frames: bool = False
 ) -> Callable[[sac.SACState, jax.Array], dict[str, jax.Array]]:
-    """`evaluate(agent, key)`: one episode in each of `num_envs` envs with tanh(mean) actions.
+    """`evaluate(agent, key)`: one episode in each of `vec`'s envs with tanh(mean) actions.
 
-    `vec` is the batched env to run (default `VecReachEnv(env, num_envs)`; the detector
-    pipelines pass their `DetectorObsEnv`). Returns per env: `reached` (within eps at some
-    step), `final_distance` (m, at the episode's last state) and, with `record_frames` (the env
-    must render), `pixels` (T, num_envs, 2, H, W, 3) of the episode.
+    `vec` is the batched env (`VecReachEnv`, or the detector pipelines' `DetectorObsEnv`).
+    Returns per env: `reached` (within eps at some step), `final_distance` (m, at the episode's
+    last state) and, with `record_frames` (the env must render), `pixels`
+    (T, num_envs, 2, H, W, 3) of the episode.
     """
+    env, num_envs = vec.env, vec.num_envs
     if record_frames and not env.config.render:
         raise ValueError("record_frames needs an env that renders (EnvConfig(render=True))")
-    vec = VecReachEnv(env, num_envs) if vec is None else vec
-    if vec.num_envs != num_envs:
-        raise ValueError(f"vec steps {vec.num_envs} envs, num_envs is {num_envs}")
     length = env.config.episode_length
 
     def evaluate(agent: sac.SACState, key: jax.Array) -> dict[str, jax.Array]:

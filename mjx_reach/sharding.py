@@ -1,9 +1,9 @@
 """Data-parallel layout of a `TrainState` over several devices: one mesh axis, `envs`.
 
-The envs are split across devices; the learner is replicated. With the layout fixed on the
-state (`shard_train_state`) and on the jitted epoch's inputs and outputs
+The envs are split across devices; the learner's params are replicated. With the layout fixed
+on the state (`shard_train_state`) and on the jitted epoch's inputs and outputs
 (`train_state_shardings`), XLA's SPMD partitioner turns the single-device epoch into a
-data-parallel one without any change to `training.py`:
+data-parallel one; `training.py` only takes the batch's sharding (below):
 
 - env states (every leaf `(E, ...)`, per-env reset keys included) are split along axis 0, so each
   device steps `E / num_devices` envs;
