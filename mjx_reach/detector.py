@@ -623,6 +623,14 @@ def _sim(image_size: int) -> _Sim:
     )
 
 
+def _posed(sim: _Sim, arm_qpos: jax.Array, ball_pos: jax.Array) -> mjx.Data:
+    """Batched scenes at arm joint angles (n, 6) with the ball at (n, 3) (`env.posed_data`)."""
+    qpos0 = jnp.asarray(sim.mj_model.qpos0, jnp.float32)
+    return jax.vmap(
+        lambda q, b: posed_data(sim.mjx_model, sim.mocap, qpos0.at[sim.qpos_adr].set(q), b)
+    )(arm_qpos, ball_pos)
+
+
 def boxes_from_segmentation(
     seg: jax.Array, class_ids: Sequence[Sequence[int]], min_pixels: int
 ) -> tuple[jax.Array, jax.Array]:
@@ -667,10 +675,7 @@ def render_batch(
     """
     sim = _sim(cfg.image_size)
     n = arm_qpos.shape[0]
-    qpos0 = jnp.asarray(sim.mj_model.qpos0, jnp.float32)
-    data = jax.vmap(
-        lambda q, b: posed_data(sim.mjx_model, sim.mocap, qpos0.at[sim.qpos_adr].set(q), b)
-    )(arm_qpos, ball_pos)
+    data = _posed(sim, arm_qpos, ball_pos)
     scene = sim.scene
     if key is None or cfg.colour_jitter <= 0:
         jitter = jnp.ones((n, 3 + scene.colour.shape[0]), jnp.float32)
@@ -718,13 +723,7 @@ def sample_scene(
     hi = jnp.asarray(env_cfg.target_high, jnp.float32) + cfg.target_margin
     ball = jax.random.uniform(k_b, (n, 3), minval=lo, maxval=hi)
     if cfg.near_head_fraction > 0:
-        base = mjx.make_data(sim.mjx_model)
-        qpos0 = jnp.asarray(sim.mj_model.qpos0, jnp.float32)
-        tip = jax.vmap(
-            lambda qq: mjx.kinematics(
-                sim.mjx_model, base.replace(qpos=qpos0.at[sim.qpos_adr].set(qq))
-            ).site_xpos[sim.tip_site]
-        )(q)
+        tip = _posed(sim, q, ball).site_xpos[:, sim.tip_site]
         off = jax.random.normal(k_off, (n, 3))
         off = off / jnp.linalg.norm(off, axis=-1, keepdims=True)
         off = off * cfg.near_head_radius * jax.random.uniform(k_near, (n, 1), minval=0.3)
