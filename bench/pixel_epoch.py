@@ -88,7 +88,7 @@ def main() -> None:
         f"envs x {args.steps} steps, {args.updates_per_step} updates of batch {args.batch_size} "
         f"per step, {args.image_size}px frames, {backend} renderer"
     )
-    rate = f"{steps / t['D']:,.0f} env steps/s, {updates / t['D']:,.0f} updates/s"
+    rate = f"{steps / t['D']:,.1f} env steps/s, {updates / t['D']:,.1f} updates/s"
     print(f"  epoch: {t['D']:.3f} s = {rate}")
     for name, seconds in parts.items():
         print(f"  {name:<24} {seconds:8.3f} s  {100 * seconds / t['D']:5.1f}%")
