@@ -41,8 +41,8 @@ class TrainArgs:
     """Train SAC on the reach task (defaults: a run that shows learning on a 2-core CPU)."""
 
     pipeline: Literal["state", "image", "curl", "boxes", "pixel"] = "state"
-    """Observation route: `state` = joint angles + privileged ball position; `image` = joint
-    angles + both cameras through a conv net trained by the critic (paper's 3rd pipeline);
+    """Observation route: `state` = joint angles + privileged tip and ball positions; `image` =
+    joint angles + both cameras through a conv net trained by the critic (paper's 3rd pipeline);
     `curl` = the same with CURL's contrastive loss and random crops (4th pipeline); `boxes` =
     joint angles + 5 head-ball box distances of a detector run every 5 steps (1st); `pixel` =
     joint angles + the ball's pixel (x, y) found at episode start (2nd). The last two need

@@ -2,9 +2,9 @@
 
 A UR3 with six velocity-controlled joints must bring the tip of its head within `success_radius`
 of a red ball placed uniformly at random in a reachable box. Observations are the six joint
-angles, the privileged ball position (for the state pipeline and rewards only) and, when the config
-asks for them, two 64x64 RGB camera frames (front, wrist). Actions are joint velocities, given in
-[-1, 1] and scaled to the UR3's limits (180 deg/s base/shoulder/elbow, 360 deg/s wrists).
+angles, the privileged tip and ball positions (for the state pipeline and rewards only) and, when
+the config asks for them, two 64x64 RGB camera frames (front, wrist). Actions are joint
+velocities, given in [-1, 1] and scaled to the UR3's limits (180 deg/s base/shoulder/elbow, 360 deg/s wrists).
 
 `ReachEnv.reset/step` handle one env and `jax.vmap` over a batch; `VecReachEnv` is the batched
 helper for training: it renders all envs at once (so the Warp backend can be used) and resets
@@ -145,7 +145,7 @@ class ReachEnv:
     @property
     def observation_shapes(self) -> dict[str, tuple[int, ...]]:
         """Shape of each `obs` field of one env."""
-        shapes = {"joints": (len(ARM_JOINTS),), "target": (3,)}
+        shapes = {"joints": (len(ARM_JOINTS),), "tip": (3,), "target": (3,)}
         if self.config.render:
             shapes["pixels"] = (len(CAMERAS), self.config.image_size, self.config.image_size, 3)
         return shapes
@@ -277,7 +277,11 @@ class ReachEnv:
     # ---- helpers ------------------------------------------------------------------------------
 
     def _observe(self, data: mjx.Data, target: jax.Array) -> dict[str, jax.Array]:
-        obs = {"joints": data.qpos[self._qpos_adr], "target": target}
+        obs = {
+            "joints": data.qpos[self._qpos_adr],
+            "tip": data.site_xpos[self._tip_site],
+            "target": target,
+        }
         if self.config.render:
             size = self.config.image_size
             obs["pixels"] = jnp.zeros((len(CAMERAS), size, size, 3), jnp.uint8)

@@ -23,8 +23,9 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-STATE_KEYS = ("joints", "target")
-"""Observation keys the state pipeline feeds to the agent: joint angles (6) and ball xyz (3)."""
+STATE_KEYS = ("joints", "tip", "target")
+"""Observation keys the state pipeline feeds to the agent: joint angles (6), the tip's xyz (3) and
+the ball's xyz (3), the paper's "ball's and agent's coordinates"."""
 
 
 def default_init(scale: float = 2.0) -> nn.initializers.Initializer:
@@ -60,7 +61,7 @@ def flatten_obs(
 
 
 def flatten_state_obs(obs: Mapping[str, jax.Array]) -> jax.Array:
-    """The state pipeline's input: `joints` (B, 6) and `target` (B, 3) -> (B, 9)."""
+    """The state pipeline's input: `joints` (B, 6), `tip` (B, 3) and `target` (B, 3) -> (B, 12)."""
     return flatten_obs(obs, STATE_KEYS)
 
 

@@ -2,7 +2,8 @@
 
 A pipeline names the observation fields the agent sees (and so the replay buffer stores), whether
 the env must render, and the encoder module that turns those fields into features for SAC.
-`state` is the paper's "cheating" baseline: joint angles + the privileged ball position.
+`state` is the paper's "cheating" baseline: joint angles + the privileged tip and ball positions
+(its "ball's and agent's coordinates").
 `image` is the third pipeline: both cameras stacked by channel into one (64, 64, 6) frame, 2 convs
 and 2 dense layers, trained by the critic loss alone. `curl` is the fourth: a 2-conv + 1-dense
 encoder to a 50-d latent trained by the critic loss and CURL's contrastive loss (`curl.py`). Both
@@ -74,9 +75,9 @@ def detector_pipeline(mode: str, key: str) -> Pipeline:
 PIPELINES: dict[str, Pipeline] = {
     "state": Pipeline(
         name="state",
-        obs_keys=("joints", "target"),
+        obs_keys=networks.STATE_KEYS,
         render=False,
-        make_encoder=lambda: networks.ConcatEncoder(keys=("joints", "target")),
+        make_encoder=lambda: networks.ConcatEncoder(keys=networks.STATE_KEYS),
     ),
     "image": Pipeline(
         name="image",

@@ -36,9 +36,9 @@ class TrainConfig:
     """How one training run collects, learns and counts. Frozen and JSON-able (checkpoints)."""
 
     pipeline: str = "state"
-    """Observation route into SAC: `state` (joints + privileged ball position), `image` (joints +
-    both cameras, conv encoder trained by the critic), `curl` (the same + CURL's contrastive
-    loss), `boxes` or `pixel` (joints + a frozen detector's head-ball distances or ball pixel)."""
+    """Observation route into SAC: `state` (joints + privileged tip and ball positions), `image`
+    (joints + both cameras, conv encoder trained by the critic), `curl` (the same + CURL's
+    contrastive loss), `boxes` or `pixel` (joints + a frozen detector's head-ball distances or ball pixel)."""
     detector: str | None = None
     """Directory of the trained detector (`python -m mjx_reach.detector train --out DIR`) that
     the `boxes` and `pixel` pipelines load; unused by the others."""

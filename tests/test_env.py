@@ -329,12 +329,14 @@ def test_continuous_reward_formula_under_random_actions(env, vec_reset, vec_step
         np.testing.assert_allclose(state.reward, expected, rtol=1e-6)
 
 
-def test_distance_is_measured_at_the_observed_joints(env, vec_reset, vec_step, rng):
-    """The reward's tip-to-ball distance is that of the pose the observation reports."""
+def test_distance_and_tip_are_measured_at_the_observed_joints(env, vec_reset, vec_step, rng):
+    """The reward's tip-to-ball distance and the observed tip are those of the pose the
+    observation reports (MuJoCo's own forward kinematics at the observed joint angles)."""
     state = vec_reset(jax.random.key(5))
     for _ in range(3):
         state = vec_step(state, random_actions(rng))
         tips = native_tips(env.mj_model, state.obs["joints"])
+        np.testing.assert_allclose(state.obs["tip"], tips, atol=1e-4)
         expected = np.linalg.norm(tips - np.asarray(state.info["target_pos"]), axis=-1)
         np.testing.assert_allclose(state.metrics["distance"], expected, atol=1e-4)
 

@@ -37,9 +37,10 @@ _update = jax.jit(sac.update)
 
 
 def _obs(key: jax.Array, lead: tuple[int, ...]) -> dict[str, jax.Array]:
-    k1, k2 = jax.random.split(key)
+    k1, k2, k3 = jax.random.split(key, 3)
     return {
         "joints": jax.random.normal(k1, lead + (6,)),
+        "tip": jax.random.uniform(k3, lead + (3,)),
         "target": jax.random.uniform(k2, lead + (3,)),
     }
 
@@ -95,7 +96,7 @@ def _np_mlp(p: dict, x: np.ndarray) -> np.ndarray:
 
 
 def _np_features(obs: dict) -> np.ndarray:
-    return np.concatenate([np.asarray(obs["joints"]), np.asarray(obs["target"])], axis=-1)
+    return np.concatenate([np.asarray(obs[k]) for k in ("joints", "tip", "target")], axis=-1)
 
 
 def _np_actor(p: dict, obs: dict) -> tuple[np.ndarray, np.ndarray]:
@@ -321,8 +322,9 @@ def test_select_action(state, batch):
 def test_flatten_state_obs():
     obs = _obs(jax.random.key(0), (B,))
     flat = networks.flatten_state_obs(obs)
-    assert flat.shape == (B, 9)
-    np.testing.assert_array_equal(np.asarray(flat[:, 6:]), np.asarray(obs["target"]))
+    assert flat.shape == (B, 12)
+    np.testing.assert_array_equal(np.asarray(flat[:, 6:9]), np.asarray(obs["tip"]))
+    np.testing.assert_array_equal(np.asarray(flat[:, 9:]), np.asarray(obs["target"]))
 
 
 class _DenseEncoder(nn.Module):
