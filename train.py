@@ -207,8 +207,9 @@ def configs_to_json(trainer: training.Trainer) -> dict[str, Any]:
     }
 
 
-def trainer_from_json(config: dict[str, Any]) -> training.Trainer:
-    """Rebuild the frozen configs of a saved run (JSON lists back to tuples)."""
+def trainer_from_json(config: dict[str, Any], run_dir: Path) -> training.Trainer:
+    """Rebuild the frozen configs of the run saved in `run_dir` (JSON lists back to tuples), and
+    load its detector (a relative `detector` path is inside `run_dir`)."""
     if config.get("version") != CONFIG_VERSION:
         raise checkpoint.CheckpointError(
             f"checkpoint config version {config.get('version')!r} is not {CONFIG_VERSION}: it was "
@@ -229,16 +230,32 @@ def trainer_from_json(config: dict[str, Any]) -> training.Trainer:
         sac_config=build(sac.SACConfig, config["sac"]),
         # Runs saved before CURL existed carry no "curl" entry: the default is what they used.
         curl_config=build(curl.CurlConfig, config.get("curl", {})),
-        detector=load_detector(train_config),
+        detector=load_detector(train_config, run_dir),
     )
 
 
-def load_detector(config: training.TrainConfig) -> Detector | None:
-    """The frozen detector of the boxes and pixel pipelines (CheckpointError if unusable)."""
+RUN_DETECTOR = "detector"
+"""Where a boxes or pixel run keeps the copy of its frozen detector, inside its run directory: the
+run is then evaluated with the detector it was trained with, wherever the original goes."""
+
+
+def load_detector(config: training.TrainConfig, base: Path = Path()) -> Detector | None:
+    """The frozen detector of the boxes and pixel pipelines, from `base / config.detector`
+    (CheckpointError if unusable)."""
     if get_pipeline(config.pipeline).detector_mode is None:
         return None
-    det_config, params = detector.load_detector(config.detector)
+    det_config, params = detector.load_detector(base / config.detector)
     return Detector(det_config, params)
+
+
+def keep_detector_copy(trainer: training.Trainer, logdir: Path) -> training.Trainer:
+    """Save the trainer's (already loaded) detector into `logdir` and point its config there."""
+    if trainer.detector is None:
+        return trainer
+    det, source = trainer.detector, trainer.config.detector
+    detector.save_detector(logdir / RUN_DETECTOR, det.config, det.params, copied_from=source)
+    config = dataclasses.replace(trainer.config, detector=RUN_DETECTOR)
+    return dataclasses.replace(trainer, config=config)
 
 
 def default_logdir(args: TrainArgs) -> Path:
@@ -290,14 +307,14 @@ def run(args: TrainArgs, mesh: jax.sharding.Mesh, fresh: training.Trainer | None
     ckpt_dir = checkpoint.checkpoint_dir(logdir)
 
     if args.resume:
-        trainer = trainer_from_json(checkpoint.load_config(ckpt_dir))
+        trainer = trainer_from_json(checkpoint.load_config(ckpt_dir), logdir)
         if args.episodes is not None:
             trainer = dataclasses.replace(
                 trainer, config=dataclasses.replace(trainer.config, episodes=args.episodes)
             )
         sharding.check_batch_divisible(trainer.sac_config.batch_size, mesh.size)
     else:
-        trainer = fresh
+        trainer = keep_detector_copy(fresh, logdir)
     cfg = trainer.config
     key = jax.random.key(cfg.seed)
     # Envs split over the mesh, params replicated; the epoch keeps that layout.
@@ -392,7 +409,7 @@ def evaluate(args: EvalArgs) -> None:
     ckpt_dir = args.checkpoint
     if (ckpt_dir / checkpoint.CHECKPOINT_SUBDIR).is_dir():
         ckpt_dir = ckpt_dir / checkpoint.CHECKPOINT_SUBDIR
-    trainer = trainer_from_json(checkpoint.load_config(ckpt_dir, args.step))
+    trainer = trainer_from_json(checkpoint.load_config(ckpt_dir, args.step), ckpt_dir.parent)
     if trainer.env_config.render_backend == "pallas" and jax.default_backend() != "gpu":
         # Trained on a GPU: the JAX caster draws the same frames here.
         env_config = dataclasses.replace(trainer.env_config, render_backend="jax")

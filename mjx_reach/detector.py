@@ -863,6 +863,18 @@ def config_from_dict(d: dict[str, Any]) -> DetectorConfig:
     return DetectorConfig(**{k: tup(v) for k, v in d.items() if k in fields})
 
 
+def save_detector(
+    directory: str | Path, cfg: DetectorConfig, params: Any, step: int = 0, **info: Any
+) -> None:
+    """Write `params` and `cfg` (and JSON-able `info`) as the detector checkpoint of `directory`,
+    readable by `load_detector`. `directory` must not hold a checkpoint at `step` yet."""
+    from mjx_reach import checkpoint
+
+    config = {"detector": dataclasses.asdict(cfg), **info}
+    with checkpoint.CheckpointSaver(checkpoint.checkpoint_dir(directory), max_to_keep=1) as saver:
+        saver.save(step, {"params": params}, config)
+
+
 def load_detector(directory: str | Path) -> tuple[DetectorConfig, Any]:
     """`(config, params)` of the detector trained into `directory` (the `--out` of `train`).
 
@@ -918,9 +930,7 @@ def train(
             bar.update(n)
             bar.set_postfix(loss=f"{metrics['train/loss']:.3f}")
     train_s = time.perf_counter() - t0
-    config = {"detector": dataclasses.asdict(cfg), "steps": steps, "batch_size": batch_size}
-    with checkpoint.CheckpointSaver(checkpoint.checkpoint_dir(run_dir), max_to_keep=1) as saver:
-        saver.save(steps, {"params": state.params}, config)
+    save_detector(run_dir, cfg, state.params, steps, steps=steps, batch_size=batch_size)
     result = evaluate(cfg, state.params, k_eval, eval_frames)
     result.update(metrics)
     result["train/seconds"] = train_s

@@ -246,3 +246,29 @@ def test_eval_reports_success_and_writes_a_video(capsys, tiny_run, tmp_path):
     assert "(epoch 2): success rate" in out and "over 2 episodes" in out
     data = video.read_bytes()
     assert len(data) > 1000 and data[4:8] == b"ftyp"  # an MP4 container
+
+
+def test_detector_run_is_evaluated_with_its_own_copy_of_the_detector(capsys, tmp_path):
+    """A pixel run saves its detector in the run directory: eval works after the original
+    detector folder is gone (or retrained), with the detector the run was trained with."""
+    import json
+
+    import jax
+
+    from mjx_reach import detector
+
+    cfg = detector.DetectorConfig(width_mult=0.25)
+    original = tmp_path / "det"
+    detector.save_detector(original, cfg, detector.init_params(cfg, jax.random.key(0)))
+    run = tmp_path / "pixel_run"
+    pixel = ["--pipeline", "pixel", "--detector", original, "--logdir", run]
+    code, _, err = cli(capsys, *TINY, "--episodes", "1", "--checkpoint-every", "0", *pixel)
+    assert code == 0, err
+    saved = json.loads((run / "config.json").read_text())["train"]["detector"]
+    assert saved == train.RUN_DETECTOR and (run / saved / "checkpoints").is_dir()
+
+    shutil.rmtree(original)
+    code, out, err = cli(capsys, "eval", "--checkpoint", run, "--episodes", "2")
+
+    assert code == 0, err
+    assert "success rate" in out and "over 2 episodes" in out
