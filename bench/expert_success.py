@@ -2,7 +2,8 @@
 
 One batched episode of `--num-envs` envs (one target each) from `EnvConfig()`; prints the share
 of first episodes that reach the ball within the episode, the mean and worst steps to success,
-and the box cells of any misses. Run: `python bench/expert_success.py [--num-envs 1000]`.
+and the box cells of any misses. Run: `python bench/expert_success.py [--num-envs 1000]
+[--aim ray]` (`ray`: the pixel pipeline's demonstrator, sweeping the camera ray through the ball).
 """
 
 from __future__ import annotations
@@ -22,11 +23,14 @@ def main() -> None:
     parser.add_argument("--num-envs", type=int, default=1000)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--noise-scale", type=float, default=0.0)
+    parser.add_argument("--aim", choices=("ball", "ray"), default="ball")
     args = parser.parse_args()
 
     cfg = EnvConfig()
     env = ReachEnv(cfg)
-    run = expert.make_rollout(env, args.num_envs, cfg.episode_length)
+    run = expert.make_rollout(
+        env, args.num_envs, cfg.episode_length, expert.ExpertConfig(aim=args.aim)
+    )
     start = time.perf_counter()
     _, traj = jax.block_until_ready(run(jax.random.key(args.seed), args.noise_scale))
     elapsed = time.perf_counter() - start
@@ -35,7 +39,7 @@ def main() -> None:
     targets = np.asarray(traj.obs["target"][0])  # (N, 3): each env's first target
     print(
         f"expert success {reached.mean():.4f} ({reached.sum()}/{reached.size} targets, "
-        f"box {cfg.target_low} - {cfg.target_high}, noise {args.noise_scale})"
+        f"box {cfg.target_low} - {cfg.target_high}, noise {args.noise_scale}, aim {args.aim})"
     )
     if reached.any():
         hit = steps[reached]

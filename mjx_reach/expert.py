@@ -13,6 +13,15 @@ stays in a comfortable pose, clear of singularities and of itself, without distu
 first order. `qdot` is then scaled down uniformly (its direction kept) until every joint is
 within `VELOCITY_LIMITS`, and divided by them to give the env's action in [-1, 1].
 
+With `aim="ray"` the expert aims only where the pixel pipeline can: that pipeline sees the ball's
+pixel in the front camera, i.e. the camera ray through the ball, but not its depth along it. The
+controller's target is then a point on that ray: first just before it enters the target box, and
+once the tip is on the ray (within `ray_capture`), `sweep_step` beyond the tip's own depth along
+it, up to where the ray leaves the box. The tip so sweeps the ray through the ball and passes it.
+Its action depends on the ray and the joint angles alone (the tip is a function of them), so a
+policy that sees the pixel and the joints can copy it, where the straight reach is a function of
+the unseen depth.
+
 `expert_action` is one env and pure (jit/vmap-able); `rollout` records a batch of expert episodes
 through `VecReachEnv` with one `jax.lax.scan` over the steps.
 """
@@ -22,15 +31,19 @@ from __future__ import annotations
 import dataclasses
 import functools
 from collections.abc import Callable
-from typing import Any
+from typing import Any, Literal
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 from flax import struct
 from mujoco import mjx
 
 from mjx_reach.env import ARM_JOINTS, VELOCITY_LIMITS, ReachEnv, State, VecEnv, VecReachEnv
+
+CAMERA = "front"
+"""The camera whose ray through the ball the `ray` expert sweeps (the detector's camera)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,6 +66,16 @@ class ExpertConfig:
     0 keeps the head pointing straight down."""
     lean_radius: float = 0.3
     """Horizontal target distance (m) at which the head points straight down."""
+    aim: Literal["ball", "ray"] = "ball"
+    """`ball`: straight at the ball (privileged); `ray`: sweep the front camera's ray through the
+    ball (what the pixel pipeline's observation determines)."""
+    ray_capture: float = 0.02
+    """Distance (m) of the tip from the ray within which the `ray` expert sweeps along it."""
+    sweep_step: float = 0.03
+    """How far (m) beyond the tip's depth along the ray the sweeping target leads it."""
+    ray_lead_in: float = 0.04
+    """The `ray` expert joins the ray this far (m) before it enters the target box, so the tip is
+    on the ray before it can pass a ball close to the box's face."""
 
     def __post_init__(self) -> None:
         if self.gain <= 0:
@@ -65,6 +88,10 @@ class ExpertConfig:
             raise ValueError(f"wrist_damping must be > 0, got {self.wrist_damping}")
         if self.lean_radius < 0:
             raise ValueError(f"lean_radius must be >= 0, got {self.lean_radius}")
+        if self.aim not in ("ball", "ray"):
+            raise ValueError(f"aim must be 'ball' or 'ray', got {self.aim!r}")
+        if self.ray_capture <= 0 or self.sweep_step <= 0 or self.ray_lead_in < 0:
+            raise ValueError("ray_capture and sweep_step must be > 0, ray_lead_in >= 0")
 
 
 @struct.dataclass
@@ -87,6 +114,40 @@ class Trajectory:
     reset_step: jax.Array
     success: jax.Array
     distance: jax.Array
+
+
+def camera_position(env: ReachEnv, camera: str = CAMERA) -> np.ndarray:
+    """World position (3,) of a camera fixed to the world (the front camera), from MuJoCo."""
+    m = env.mj_model
+    if m.cam_bodyid[m.camera(camera).id] != 0:
+        raise ValueError(f"camera {camera!r} is not fixed to the world")
+    data = mujoco.MjData(m)
+    mujoco.mj_kinematics(m, data)
+    mujoco.mj_camlight(m, data)
+    return data.cam_xpos[m.camera(camera).id].copy()
+
+
+def ray_target(
+    camera: jax.Array,
+    ball: jax.Array,
+    tip: jax.Array,
+    low: jax.Array,
+    high: jax.Array,
+    config: ExpertConfig,
+) -> jax.Array:
+    """The `ray` expert's target (3,): on the ray from `camera` through `ball`, `ray_lead_in`
+    before its entry into the box [`low`, `high`] until `tip` is within `ray_capture` of the ray, then `sweep_step`
+    beyond the tip's depth along it (at most the ray's exit from the box)."""
+    u = ball - camera
+    u = u / jnp.linalg.norm(u)
+    safe = jnp.where(jnp.abs(u) < 1e-9, 1e-9, u)
+    t0, t1 = (low - camera) / safe, (high - camera) / safe
+    near = jnp.max(jnp.minimum(t0, t1)) - config.ray_lead_in
+    far = jnp.min(jnp.maximum(t0, t1))
+    depth = jnp.dot(tip - camera, u)
+    off_ray = jnp.linalg.norm(tip - (camera + depth * u))
+    s = jnp.where(off_ray > config.ray_capture, near, jnp.clip(depth + config.sweep_step, near, far))
+    return camera + s * u
 
 
 def expert_action(env: ReachEnv, state: State, config: ExpertConfig = ExpertConfig()) -> jax.Array:
@@ -118,6 +179,10 @@ def expert_action(env: ReachEnv, state: State, config: ExpertConfig = ExpertConf
     eye = jnp.eye(3, dtype=jp.dtype)
     jp_pinv = jp.T @ jnp.linalg.inv(jp @ jp.T + config.damping**2 * eye)  # (6, 3)
     target = state.info["target_pos"]
+    if config.aim == "ray":
+        cfg = env.config
+        low, high = jnp.asarray(cfg.target_low), jnp.asarray(cfg.target_high)
+        target = ray_target(jnp.asarray(camera_position(env)), target, tip, low, high, config)
     qdot = jp_pinv @ (config.gain * (target - tip))
 
     # Head axis (z of the head body) towards `want`, down leaning along the horizontal radial

@@ -11,7 +11,9 @@ pixel pipelines see the joint angles (after the encoder) but never the ball posi
 enters the reward; their actors read a stop-gradient copy of the critic's encoder.
 `boxes` and `pixel` are the first and second: a frozen detector on the front camera
 (`detector_obs.py`) gives 5 head-ball box distances (every 5 steps) or the ball's pixel (x, y) at
-episode start, concatenated with the joint angles into an MLP's input (11 or 8 values).
+episode start, concatenated with the joint angles into an MLP's input (11 or 8 values). The pixel
+pipeline's demos sweep the ball's camera ray (`expert.ExpertConfig.aim`): its observation holds
+the ray, not the depth.
 """
 
 from __future__ import annotations
@@ -43,6 +45,9 @@ class Pipeline:
     detector_mode: str | None = None
     """`boxes` or `pixel`: the env is wrapped in `detector_obs.DetectorObsEnv` (needs a trained
     detector); None: no detector."""
+    demo_aim: str = "ball"
+    """Where the demonstrator aims (`expert.ExpertConfig.aim`): `ray` for the pixel pipeline,
+    whose observation fixes the ball's camera ray but not its depth along it."""
 
 
 def make_image_encoder() -> networks.PixelStateEncoder:
@@ -60,7 +65,7 @@ def make_image_encoder() -> networks.PixelStateEncoder:
     )
 
 
-def detector_pipeline(mode: str, key: str) -> Pipeline:
+def detector_pipeline(mode: str, key: str, demo_aim: str = "ball") -> Pipeline:
     """A detector pipeline: the joint angles and the detector's `key` entry, concatenated."""
     keys = ("joints", key)
     return Pipeline(
@@ -69,6 +74,7 @@ def detector_pipeline(mode: str, key: str) -> Pipeline:
         render=True,
         make_encoder=lambda: networks.ConcatEncoder(keys=keys),
         detector_mode=mode,
+        demo_aim=demo_aim,
     )
 
 
@@ -95,7 +101,7 @@ PIPELINES: dict[str, Pipeline] = {
         contrastive=True,
     ),
     "boxes": detector_pipeline("boxes", "boxes"),
-    "pixel": detector_pipeline("pixel", "ball_px"),
+    "pixel": detector_pipeline("pixel", "ball_px", demo_aim="ray"),
 }
 
 

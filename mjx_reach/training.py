@@ -206,6 +206,7 @@ class Trainer:
                 demo_key,
                 cfg.demo_envs,
                 env.config.episode_length,
+                config=expert.ExpertConfig(aim=pipe.demo_aim),
                 vec=self.make_vec(cfg.demo_envs),
             )
             steps = replay.steps_from_trajectory(trajectory, pipe.obs_keys)

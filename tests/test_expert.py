@@ -152,3 +152,34 @@ def test_config_validation():
         expert.ExpertConfig(gain=0.0)
     with pytest.raises(ValueError):
         expert.ExpertConfig(damping=-1.0)
+    with pytest.raises(ValueError, match="aim"):
+        expert.ExpertConfig(aim="tip")
+
+
+def test_ray_target_joins_then_sweeps_the_camera_ray():
+    """Hand case: camera at the origin, ball on +x, box x in [0.5, 2]: off the ray the target is
+    `ray_lead_in` before the box; on it, `sweep_step` beyond the tip, never past the box."""
+    cfg = expert.ExpertConfig(aim="ray", ray_capture=0.02, sweep_step=0.03, ray_lead_in=0.04)
+    cam, ball = np.zeros(3), np.array([1.2, 0.0, 0.0])
+    low, high = np.array([0.5, -1.0, -1.0]), np.array([2.0, 1.0, 1.0])
+
+    def target(tip):
+        return np.asarray(expert.ray_target(cam, ball, np.asarray(tip), low, high, cfg))
+
+    np.testing.assert_allclose(target([1.0, 0.3, 0.0]), [0.46, 0.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(target([0.8, 0.01, 0.0]), [0.83, 0.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(target([1.99, 0.0, 0.01]), [2.0, 0.0, 0.0], atol=1e-6)
+
+
+def test_ray_expert_reaches_targets(env):
+    """The pixel pipeline's demonstrator, which never uses the ball's depth, still reaches it."""
+    run = expert.make_rollout(
+        env,
+        64,
+        env.config.episode_length,
+        expert.ExpertConfig(aim="ray"),
+        compiler_options=FAST_COMPILE,
+    )
+    _, traj = run(jax.random.key(1))
+    reached, _ = expert.first_episode_stats(traj)
+    assert float(np.mean(reached)) >= 0.97
