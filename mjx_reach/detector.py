@@ -368,15 +368,16 @@ class Batch:
 
     images: (n, H, W, 3) uint8 front-camera frames; boxes: (n, 2, 4) float32 corner boxes
     `(x0, y0, x1, y1)` in [0, 1] (slot 0 head, slot 1 ball); labels: (n, 2) int32 (1, 2);
-    valid: (n, 2) float32, 1 where the object has >= `min_pixels` pixels; ball_uv: (n, 2)
-    float32 pinhole projection of the ball centre in pixels `(u, v)` (pixel (r, c) spans
-    [c, c + 1) x [r, r + 1)).
+    valid: (n, 2) float32, 1 where the object has >= `min_pixels` pixels; pixels: (n, 2)
+    float32 visible pixels of each object; ball_uv: (n, 2) float32 pinhole projection of the
+    ball centre in pixels `(u, v)` (pixel (r, c) spans [c, c + 1) x [r, r + 1)).
     """
 
     images: jax.Array
     boxes: jax.Array
     labels: jax.Array
     valid: jax.Array
+    pixels: jax.Array
     ball_uv: jax.Array
 
 
@@ -642,11 +643,11 @@ def boxes_from_segmentation(
 
     Returns:
       boxes (M, 4) corner boxes in [0, 1]: the min/max pixel extents, pixel (r, c) spanning
-      [c, c + 1) x [r, r + 1); valid (M,) float32.
+      [c, c + 1) x [r, r + 1); valid (M,) float32; pixels (M,) float32 visible pixel counts.
     """
     h, w = seg.shape
     rows, cols = jnp.arange(h), jnp.arange(w)
-    boxes, valid = [], []
+    boxes, valid, pixels = [], [], []
     for ids in class_ids:
         mask = jnp.isin(seg, jnp.asarray(ids))
         in_col, in_row = jnp.any(mask, axis=0), jnp.any(mask, axis=1)
@@ -654,11 +655,13 @@ def boxes_from_segmentation(
         x1 = jnp.max(jnp.where(in_col, cols, -1)) + 1
         y0 = jnp.min(jnp.where(in_row, rows, h))
         y1 = jnp.max(jnp.where(in_row, rows, -1)) + 1
-        ok = jnp.sum(mask) >= min_pixels
+        count = jnp.sum(mask)
+        ok = count >= min_pixels
         box = jnp.stack([x0 / w, y0 / h, x1 / w, y1 / h]).astype(jnp.float32)
         boxes.append(jnp.where(ok, box, 0.0))
         valid.append(ok.astype(jnp.float32))
-    return jnp.stack(boxes), jnp.stack(valid)
+        pixels.append(count.astype(jnp.float32))
+    return jnp.stack(boxes), jnp.stack(valid), jnp.stack(pixels)
 
 
 def render_batch(
@@ -693,7 +696,7 @@ def render_batch(
 
     frames = jax.vmap(draw)(jitter, data)
     seg = frames.seg[:, 0]  # (n, H, W)
-    boxes, valid = jax.vmap(
+    boxes, valid, pixels = jax.vmap(
         lambda s: boxes_from_segmentation(s, (sim.head_ids, (sim.ball_id,)), cfg.min_pixels)
     )(seg)
     # Pinhole projection of the ball centre (MuJoCo camera: looks along -z, y up).
@@ -705,7 +708,14 @@ def render_batch(
         [half + sim.focal * p[:, 0] / depth, half - sim.focal * p[:, 1] / depth], axis=-1
     )
     labels = jnp.broadcast_to(jnp.asarray([1, 2], jnp.int32), (n, MAX_OBJECTS))
-    return Batch(images=frames.rgb[:, 0], boxes=boxes, labels=labels, valid=valid, ball_uv=ball_uv)
+    return Batch(
+        images=frames.rgb[:, 0],
+        boxes=boxes,
+        labels=labels,
+        valid=valid,
+        pixels=pixels,
+        ball_uv=ball_uv,
+    )
 
 
 def sample_scene(
@@ -761,6 +771,43 @@ def average_precision(scores: np.ndarray, is_tp: np.ndarray, num_gt: int) -> flo
     return float(np.sum((mrec[i + 1] - mrec[i]) * mpre[i + 1]))
 
 
+DIFFICULT_PIXELS = 4
+"""Objects with fewer visible pixels (under a 2x2 patch: almost hidden, or at the frame's edge),
+whose box one pixel of error already takes below IoU 0.5, are "difficult" in the sense of PASCAL
+VOC: `evaluate_detections` also reports AP without them. (Objects are small here: the median
+labelled head shows 13 pixels, the ball 12.)"""
+
+
+def _class_ap(
+    boxes: np.ndarray,
+    scores: np.ndarray,
+    kept: np.ndarray,
+    gt: np.ndarray,
+    valid: np.ndarray,
+    scored: np.ndarray,
+    iou_threshold: float,
+) -> float:
+    """AP of one class over frames: (N, K, 4) boxes, (N, K) scores and NMS-kept flags, (N, 4)
+    labelled box, (N,) labelled and scored flags (a frame not scored adds no detection and no
+    object)."""
+    all_scores, all_tp = [], []
+    for i in np.nonzero(scored)[0]:
+        s, b = scores[i][kept[i]], boxes[i][kept[i]]
+        tp = np.zeros(len(s), bool)
+        if valid[i] and len(s):
+            ov = np.asarray(iou(jnp.asarray(b), jnp.asarray(gt[i][None])))[:, 0]
+            hits = np.nonzero(ov >= iou_threshold)[0]
+            if len(hits):
+                tp[hits[np.argmax(s[hits])]] = True
+        all_scores.append(s)
+        all_tp.append(tp)
+    if not all_scores:
+        return float("nan")
+    return average_precision(
+        np.concatenate(all_scores), np.concatenate(all_tp), int((valid & scored).sum())
+    )
+
+
 def evaluate_detections(
     det: Detections, batch: Batch, image_size: int, iou_threshold: float = 0.5
 ) -> dict[str, float]:
@@ -768,29 +815,24 @@ def evaluate_detections(
 
     Every NMS-kept box of a class (any score) is a detection; a frame has at most one object
     per class, so a detection is a true positive when it overlaps it by >= `iou_threshold` and
-    is the first (best-scoring) to do so. The ball-centre error is between the best ball box's
-    centre and the labelled box's centre, over frames with a labelled ball that was found.
+    is the first (best-scoring) to do so. `ap50_<class>` counts every labelled object;
+    `ap50_<class>_visible` sets aside the frames whose object is difficult (fewer than
+    `DIFFICULT_PIXELS` visible pixels): neither the object nor that frame's detections of its
+    class count, as VOC ignores its difficult objects. The ball-centre error is between the best
+    ball box's centre and the labelled box's centre, over frames with a labelled ball that was
+    found.
     """
     boxes, scores = np.asarray(det.boxes), np.asarray(det.scores)  # (N, 2, K, 4), (N, 2, K)
     kept = np.asarray(det.valid) | (scores > 0)
     gt, valid = np.asarray(batch.boxes), np.asarray(batch.valid) > 0  # (N, 2, 4), (N, 2)
+    difficult = valid & (np.asarray(batch.pixels) < DIFFICULT_PIXELS)
     out: dict[str, float] = {}
     for c, name in enumerate(CLASS_NAMES[1:]):
-        all_scores, all_tp = [], []
-        for i in range(boxes.shape[0]):
-            m = kept[i, c]
-            s, b = scores[i, c][m], boxes[i, c][m]
-            tp = np.zeros(len(s), bool)
-            if valid[i, c] and len(s):
-                ov = np.asarray(iou(jnp.asarray(b), jnp.asarray(gt[i, c][None])))[:, 0]
-                hits = np.nonzero(ov >= iou_threshold)[0]
-                if len(hits):
-                    tp[hits[np.argmax(s[hits])]] = True
-            all_scores.append(s)
-            all_tp.append(tp)
-        out[f"eval/ap50_{name}"] = average_precision(
-            np.concatenate(all_scores), np.concatenate(all_tp), int(valid[:, c].sum())
-        )
+        per_class = (boxes[:, c], scores[:, c], kept[:, c], gt[:, c], valid[:, c])
+        everything = np.ones(len(valid), bool)
+        out[f"eval/ap50_{name}"] = _class_ap(*per_class, everything, iou_threshold)
+        out[f"eval/ap50_{name}_visible"] = _class_ap(*per_class, ~difficult[:, c], iou_threshold)
+        out[f"eval/difficult_frac_{name}"] = float(difficult[:, c].mean())
         out[f"eval/found_rate_{name}"] = (
             float(np.mean(np.asarray(det.found)[valid[:, c], c]))
             if valid[:, c].any()
@@ -976,7 +1018,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     print(json.dumps(result, indent=2))
     print(
-        f"AP@0.5 head {result['eval/ap50_head']:.3f}, ball {result['eval/ap50_ball']:.3f}; "
+        f"AP@0.5 head {result['eval/ap50_head']:.3f}, ball {result['eval/ap50_ball']:.3f} "
+        f"(without objects under {DIFFICULT_PIXELS} visible pixels: head "
+        f"{result['eval/ap50_head_visible']:.3f}, ball {result['eval/ap50_ball_visible']:.3f}); "
         f"median ball-centre error {result['eval/ball_center_err_median_px']:.2f} px "
         f"on {int(result['eval/frames'])} held-out frames"
     )

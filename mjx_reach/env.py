@@ -4,7 +4,8 @@ A UR3 with six velocity-controlled joints must bring the tip of its head within 
 of a red ball placed uniformly at random in a reachable box. Observations are the six joint
 angles, the privileged tip and ball positions (for the state pipeline and rewards only) and, when
 the config asks for them, two 64x64 RGB camera frames (front, wrist). Actions are joint
-velocities, given in [-1, 1] and scaled to the UR3's limits (180 deg/s base/shoulder/elbow, 360 deg/s wrists).
+velocities, given in [-1, 1] and scaled to the UR3's limits (180 deg/s base/shoulder/elbow,
+360 deg/s wrists).
 
 `ReachEnv.reset/step` handle one env and `jax.vmap` over a batch; `VecReachEnv` is the batched
 helper for training: it renders all envs at once (so the Warp backend can be used) and resets

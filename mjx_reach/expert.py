@@ -135,9 +135,10 @@ def ray_target(
     high: jax.Array,
     config: ExpertConfig,
 ) -> jax.Array:
-    """The `ray` expert's target (3,): on the ray from `camera` through `ball`, `ray_lead_in`
-    before its entry into the box [`low`, `high`] until `tip` is within `ray_capture` of the ray, then `sweep_step`
-    beyond the tip's depth along it (at most the ray's exit from the box)."""
+    """The `ray` expert's target (3,), on the ray from `camera` through `ball`: `ray_lead_in`
+    before its entry into the box [`low`, `high`] until `tip` is within `ray_capture` of the
+    ray, then `sweep_step` beyond the tip's depth along it (at most the ray's exit from the box).
+    """
     u = ball - camera
     u = u / jnp.linalg.norm(u)
     safe = jnp.where(jnp.abs(u) < 1e-9, 1e-9, u)
@@ -146,7 +147,9 @@ def ray_target(
     far = jnp.min(jnp.maximum(t0, t1))
     depth = jnp.dot(tip - camera, u)
     off_ray = jnp.linalg.norm(tip - (camera + depth * u))
-    s = jnp.where(off_ray > config.ray_capture, near, jnp.clip(depth + config.sweep_step, near, far))
+    s = jnp.where(
+        off_ray > config.ray_capture, near, jnp.clip(depth + config.sweep_step, near, far)
+    )
     return camera + s * u
 
 

@@ -38,7 +38,8 @@ class TrainConfig:
     pipeline: str = "state"
     """Observation route into SAC: `state` (joints + privileged tip and ball positions), `image`
     (joints + both cameras, conv encoder trained by the critic), `curl` (the same + CURL's
-    contrastive loss), `boxes` or `pixel` (joints + a frozen detector's head-ball distances or ball pixel)."""
+    contrastive loss), `boxes` or `pixel` (joints + a frozen detector's head-ball distances or
+    ball pixel)."""
     detector: str | None = None
     """Directory of the trained detector (`python -m mjx_reach.detector train --out DIR`) that
     the `boxes` and `pixel` pipelines load; unused by the others."""

@@ -1,7 +1,6 @@
 """Tests of the MobileNet-SSD-lite detector: box maths against hand-computed cases, NMS, labels
 from the segmentation against the pinhole projection, overfitting one batch, checkpoints."""
 
-import dataclasses
 import json
 
 import jax
@@ -207,10 +206,8 @@ def test_load_detector_missing_says_how_to_train(tmp_path):
 
 def test_checkpoint_round_trip(overfit, tmp_path):
     _, state, *_ = overfit
-    out = checkpoint.prepare_run_dir(tmp_path / "det")
-    config = {"detector": dataclasses.asdict(TINY)}
-    with checkpoint.CheckpointSaver(checkpoint.checkpoint_dir(out)) as saver:
-        saver.save(150, {"params": state.params}, config)
+    out = tmp_path / "det"
+    D.save_detector(out, TINY, state.params, 150)
     cfg, params = D.load_detector(out)
     assert cfg == TINY
     for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(state.params), strict=True):
@@ -231,3 +228,37 @@ def test_cli_train_saves_and_reports(tmp_path, capsys):
     assert jax.tree.structure(params) == jax.tree.structure(shapes)
     with pytest.raises(checkpoint.RunDirError):  # no silent overwrite of a finished run
         D.main(argv)
+
+
+def test_ap_sets_aside_difficult_objects():
+    """Three frames, one head each: two found exactly, one (2 visible pixels) missed by its only
+    box, which scores highest. Every object counts in ap50_head; the difficult one and its box do
+    not in _visible."""
+    gt = np.array([[0.1, 0.1, 0.5, 0.5], [0.2, 0.2, 0.6, 0.6], [0.3, 0.3, 0.35, 0.35]])
+    pred = gt.copy()
+    pred[2] = [0.6, 0.6, 0.9, 0.9]  # no overlap with its object
+    n = len(gt)
+    scores = np.array([0.9, 0.9, 0.95])
+    two = lambda a: np.stack([a, a], axis=1)  # noqa: E731  (head and ball slots alike)
+    det = D.Detections(
+        boxes=jnp.asarray(two(pred)[:, :, None]),
+        scores=jnp.asarray(two(scores)[:, :, None]),
+        valid=jnp.ones((n, 2, 1), bool),
+        best_box=jnp.asarray(two(pred)),
+        best_score=jnp.asarray(two(scores)),
+        found=jnp.ones((n, 2), bool),
+    )
+    pixels = np.array([200.0, 200.0, 2.0])
+    batch = D.Batch(
+        images=jnp.zeros((n, 8, 8, 3), jnp.uint8),
+        boxes=jnp.asarray(two(gt)),
+        labels=jnp.tile(jnp.asarray([1, 2]), (n, 1)),
+        valid=jnp.ones((n, 2)),
+        pixels=jnp.asarray(two(pixels)),
+        ball_uv=jnp.zeros((n, 2)),
+    )
+    result = D.evaluate_detections(det, batch, image_size=8)
+    # Strict: the miss ranks first, so the precision is 2/3 at the highest recall, 2/3: AP 4/9.
+    assert result["eval/ap50_head"] == pytest.approx(4 / 9)
+    assert result["eval/ap50_head_visible"] == pytest.approx(1.0)
+    assert result["eval/difficult_frac_head"] == pytest.approx(1 / 3)
