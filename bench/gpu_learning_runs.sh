@@ -33,7 +33,11 @@ run() {  # name, time limit (s), train.py flags
 
 run state_g64 170 --num-envs 64 --episodes 3000 --updates-per-step 64
 
-python3 bench/detector_speed.py --batch-size 256 > "$OUT/det_speed_256.json" 2> /tmp/r/speed.log
+json_only() {  # stdin's JSON object (mujoco-mjx may print import notes before it)
+  sed -n '/^{/,/^}/p'
+}
+python3 bench/detector_speed.py --batch-size 256 2> /tmp/r/speed.log | json_only \
+  > "$OUT/det_speed_256.json"
 steps=$(python3 -c "import json,sys; r=json.load(open(sys.argv[1])); \
 print(max(1000, min(20000, int(r['train_steps_per_s'] * $DET_TRAIN_S) // 100 * 100)))" \
   "$OUT/det_speed_256.json" || echo 3000)
@@ -52,6 +56,6 @@ run state_demos 200 --num-envs 64 --episodes 3000 --updates-per-step 64 --demos 
   run pixel_demos 130 --pipeline pixel --detector /tmp/r/det --num-envs 64 --demos 256 \
     --demo-mode separate --episodes 3000
   python3 bench/detector_speed.py --batch-size 4096 --iters 4 --train-steps-per-call 2 \
-    > "$OUT/det_speed_4096.json" 2>> /tmp/r/speed.log
+    2>> /tmp/r/speed.log | json_only > "$OUT/det_speed_4096.json"
 ) &
 wait
