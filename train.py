@@ -31,7 +31,7 @@ from mjx_reach.detector_obs import Detector
 from mjx_reach.env import EnvConfig, ReachEnv, VecReachEnv
 from mjx_reach.pipelines import get_pipeline
 
-CONFIG_VERSION = 1
+CONFIG_VERSION = 2  # 2: the state pipeline observes the tip (its nets take 12 inputs, not 9)
 PIXEL_BUFFER_SIZE = 100_000  # default replay capacity of the pixel pipelines
 SPARSE_INIT_ALPHA = 0.01  # default initial temperature with --reward sparse
 

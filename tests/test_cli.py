@@ -226,6 +226,22 @@ def test_eval_corrupt_checkpoint(capsys, tiny_run, tmp_path, corrupt):
     assert "success rate" not in out
 
 
+def test_eval_of_a_run_saved_by_another_version(capsys, tiny_run, tmp_path):
+    """A checkpoint whose config carries another CONFIG_VERSION (its nets may have other input
+    sizes) is refused with a message, not a shape error from deep in the restore."""
+    import json
+
+    run, state = _broken_copy(tiny_run, tmp_path / "run")
+    meta = state.parent / "config" / "metadata"
+    config = json.loads(meta.read_text())
+    meta.write_text(json.dumps({**config, "version": train.CONFIG_VERSION - 1}))
+
+    code, out, err = cli(capsys, "eval", "--checkpoint", run, "--episodes", "2")
+
+    assert_user_error(code, err, "version", "another version of mjx_reach")
+    assert "success rate" not in out
+
+
 # --- train -> eval -------------------------------------------------------------------------------
 
 
