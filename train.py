@@ -78,6 +78,9 @@ class TrainArgs:
     term outweighs it for the whole run (measured in docs/RESULTS.md)."""
     target_entropy: float | None = None
     """Override the temperature's entropy target (default -|A| = -6)."""
+    bc_weight: float = 0.0
+    """Behaviour cloning of the demo share of every batch (TD3+BC's scale-free weight; needs
+    --demo-mode separate); 0: off."""
     backup_entropy: bool | None = None
     """Entropy bonus in the critic target; default on, except off for --reward sparse (a sparse
     reward with termination on success cannot outweigh the bonus the agent loses by ending)."""
@@ -152,6 +155,13 @@ def build_configs(args: TrainArgs) -> tuple[training.TrainConfig, EnvConfig, sac
         overrides["init_alpha"] = SPARSE_INIT_ALPHA
     if args.target_entropy is not None:
         overrides["target_entropy"] = args.target_entropy
+    if args.bc_weight:
+        if args.bc_weight < 0 or args.demo_mode != "separate" or not args.demos:
+            raise ValueError(
+                f"--bc-weight {args.bc_weight} needs a value > 0 and demos in their own buffer: "
+                "pass --demos N --demo-mode separate"
+            )
+        overrides["bc_weight"] = args.bc_weight
     overrides["backup_entropy"] = (
         args.reward != "sparse" if args.backup_entropy is None else args.backup_entropy
     )

@@ -266,18 +266,21 @@ def sample_mixed(
     """Batch whose last axis is `round(B * demo_fraction)` demo and the rest online samples.
 
     Both buffers must store the same fields. The demo part comes first along the last axis of
-    `shape`; `demo_fraction` is a Python float (static), so the split is exact in every batch.
+    `shape`, and `batch["demo"]` (float32, `shape`) is 1 on its rows; `demo_fraction` is a Python
+    float (static), so the split is exact in every batch.
     """
     if not 0.0 <= demo_fraction <= 1.0:
         raise ValueError(f"demo_fraction must be in [0, 1], got {demo_fraction}")
     *lead, width = shape
     n_demo = round(width * demo_fraction)
+    is_demo = jnp.broadcast_to(jnp.arange(width) < n_demo, shape).astype(jnp.float32)
     if n_demo == 0:
-        return sample(buffer, key, shape)
+        return {**sample(buffer, key, shape), "demo": is_demo}
     if n_demo == width:
-        return sample(demos, key, shape)
+        return {**sample(demos, key, shape), "demo": is_demo}
     demo_key, online_key = jax.random.split(key)
     demo = sample(demos, demo_key, (*lead, n_demo))
     online = sample(buffer, online_key, (*lead, width - n_demo))
     axis = len(lead)
-    return jax.tree.map(lambda a, b: jnp.concatenate([a, b], axis=axis), demo, online)
+    batch = jax.tree.map(lambda a, b: jnp.concatenate([a, b], axis=axis), demo, online)
+    return {**batch, "demo": is_demo}

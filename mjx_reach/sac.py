@@ -96,6 +96,10 @@ class SACConfig:
     share_encoder: bool = False
     """The actor uses the critic's encoder params (copied before each actor step) and does not
     train them (DrQ/CURL); needs an encoder with params and an actor with `detach_encoder`."""
+    bc_weight: float = 0.0
+    """Behaviour cloning on the batch's demo rows (`batch["demo"]`), TD3+BC's way (Fujimoto & Gu
+    2021): the actor loss adds `bc_weight * sg(mean |min Q|) * mean ||a - a_demo||^2`, so the
+    weight is free of the reward's scale. 0: off."""
 
     @classmethod
     def paper(cls, **overrides: Any) -> SACConfig:
@@ -291,14 +295,21 @@ def critic_loss(
 def actor_loss(
     actor_params: Any, state: SACState, batch: Batch, key: jax.Array
 ) -> tuple[jax.Array, tuple[Metrics, jax.Array]]:
-    """mean(alpha * log pi(a|s) - min_i Q_i(s, a)), a reparameterised; aux: metrics, log pi (B,)."""
+    """mean(alpha * log pi(a|s) - min_i Q_i(s, a)), a reparameterised, + the BC term of
+    `SACConfig.bc_weight` on demo rows; aux: metrics, log pi (B,)."""
     action, log_prob = _policy(state, actor_params, batch["obs"], key)
-    q = state.critic.apply({"params": state.critic_params}, batch["obs"], action)
+    q = jnp.min(state.critic.apply({"params": state.critic_params}, batch["obs"], action), axis=0)
     alpha = state.alpha
     mask = batch.get("mask")
-    loss = _masked_mean(alpha * log_prob - jnp.min(q, axis=0), mask)
-    entropy = -_masked_mean(log_prob, mask)
-    return loss, ({"train/actor_loss": loss, "train/entropy": entropy}, log_prob)
+    loss = _masked_mean(alpha * log_prob - q, mask)
+    metrics = {"train/entropy": -_masked_mean(log_prob, mask)}
+    if state.config.bc_weight > 0 and "demo" in batch:
+        scale = jax.lax.stop_gradient(_masked_mean(jnp.abs(q), mask))
+        bc = _masked_mean(jnp.sum((action - batch["action"]) ** 2, axis=-1), batch["demo"])
+        loss = loss + state.config.bc_weight * scale * bc
+        metrics["train/bc_loss"] = bc
+    metrics["train/actor_loss"] = loss
+    return loss, (metrics, log_prob)
 
 
 def temperature_loss(

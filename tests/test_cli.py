@@ -95,6 +95,8 @@ def _broken_copy(run: Path, dest: Path) -> tuple[Path, Path]:
         (["--checkpoint-every", "-1"], ["--checkpoint-every", "-1"]),
         (["--keep-checkpoints", "0"], ["--keep-checkpoints", "0"]),
         (["--init-alpha", "0"], ["--init-alpha", "0"]),
+        (["--bc-weight", "0.5"], ["--bc-weight", "--demo-mode separate"]),
+        (["--bc-weight", "-1", "--demos", "4", "--demo-mode", "separate"], ["--bc-weight -1"]),
         (["--pipeline", "boxes"], ["boxes", "--detector DIR", "python -m mjx_reach.detector"]),
         (
             ["--pipeline", "pixel", "--detector", "no_detector_here"],

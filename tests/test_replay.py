@@ -226,6 +226,7 @@ def test_demo_fraction(fraction):
     is_demo = b["obs"]["marker"] == 1.0
     np.testing.assert_array_equal(is_demo.sum(axis=1), n_demo)  # exact in every row
     assert is_demo[:, :n_demo].all()
+    np.testing.assert_array_equal(b["demo"], is_demo.astype(np.float32))  # flags the demo rows
     np.testing.assert_array_equal(b["next_obs"]["marker"], b["obs"]["marker"])
     np.testing.assert_array_equal(b["next_obs"]["t"], b["obs"]["t"] + 1)
     assert b["obs"]["pixels"].dtype == np.uint8

@@ -174,6 +174,22 @@ def test_actor_loss_matches_numpy(state, batch):
     np.testing.assert_allclose(float(metrics["train/entropy"]), -logp.mean(), rtol=2e-5)
 
 
+def test_actor_loss_behaviour_cloning_term(state, batch):
+    """bc_weight > 0 adds bc_weight * mean|min Q| * mean over the demo rows of ||a - a_demo||^2."""
+    key = jax.random.key(11)
+    demo = (np.arange(B) < B // 2).astype(np.float32)
+    bc_state = state.replace(config=dataclasses.replace(state.config, bc_weight=0.4))
+    loss, (metrics, _) = _actor_loss(
+        bc_state.actor_params, bc_state, {**batch, "demo": jnp.asarray(demo)}, key
+    )
+    a, logp = _np_sample(_np(state.actor_params), batch["obs"], key)
+    q = _np_critic(_np(state.critic_params), batch["obs"], a).min(axis=0)
+    bc = np.sum((a - np.asarray(batch["action"])) ** 2, axis=-1)[demo > 0].mean()
+    expected = np.mean(float(state.alpha) * logp - q) + 0.4 * np.abs(q).mean() * bc
+    np.testing.assert_allclose(float(loss), expected, rtol=2e-5)
+    np.testing.assert_allclose(float(metrics["train/bc_loss"]), bc, rtol=2e-5)
+
+
 def test_tanh_log_prob_is_finite_when_saturated():
     mean = jnp.full((2, A), 30.0)
     action, log_prob = networks.sample_tanh_gaussian(
