@@ -56,7 +56,10 @@ run sparse_sep 300 --num-envs 64 --episodes 3000 --reward sparse --demos 256 \
   keep_log det
   tar cf "$OUT/det.tar" -C /tmp/r det
   run pixel_demos 150 --pipeline pixel --detector /tmp/r/det --num-envs 64 --demos 256 \
+    --demo-mode separate --episodes 3000 &
+  run pixel_bc 150 --pipeline pixel --detector /tmp/r/det --num-envs 64 --demos 256 \
     --demo-mode separate --bc-weight 10 --episodes 3000
+  wait
   speed 4096 --iters 4 --train-steps-per-call 2
 ) &
 wait
