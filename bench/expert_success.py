@@ -2,8 +2,10 @@
 
 One batched episode of `--num-envs` envs (one target each) from `EnvConfig()`; prints the share
 of first episodes that reach the ball within the episode, the mean and worst steps to success,
-and the box cells of any misses. Run: `python bench/expert_success.py [--num-envs 1000]
-[--aim ray]` (`ray`: the pixel pipeline's demonstrator, sweeping the camera ray through the ball).
+and the box cells of any misses; with `--aim ray`, also how long the balls' camera rays run
+inside the target box (the depth the pixel pipeline cannot see). Run:
+`python bench/expert_success.py [--num-envs 1000] [--aim ray]` (`ray`: the pixel pipeline's
+demonstrator, sweeping the camera ray through the ball).
 """
 
 from __future__ import annotations
@@ -47,6 +49,19 @@ def main() -> None:
             f"steps to success: mean {hit.mean():.2f}, median {np.median(hit):.0f}, "
             f"p99 {np.percentile(hit, 99):.0f}, max {hit.max()} (of {cfg.episode_length}); "
             f"mean time {hit.mean() * cfg.n_substeps * env.mj_model.opt.timestep:.2f} s"
+        )
+    if args.aim == "ray":
+        # The depth the pixel observation leaves open: the ball's ray inside the target box.
+        _, near, far = expert.ray_span(
+            expert.camera_position(env),
+            targets,
+            np.asarray(cfg.target_low),
+            np.asarray(cfg.target_high),
+        )
+        span = np.asarray(far - near)
+        print(
+            f"ray inside the target box: median {np.median(span):.3f} m, mean {span.mean():.3f} "
+            f"m, max {span.max():.3f} m (success radius {cfg.success_radius} m)"
         )
     for target in targets[~reached]:
         print(f"  missed target {np.round(target, 3).tolist()}")

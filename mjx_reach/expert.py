@@ -40,10 +40,8 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
+from mjx_reach.detector import CAMERA  # the `ray` expert sweeps the detector camera's ray
 from mjx_reach.env import ARM_JOINTS, VELOCITY_LIMITS, ReachEnv, State, VecEnv, VecReachEnv
-
-CAMERA = "front"
-"""The camera whose ray through the ball the `ray` expert sweeps (the detector's camera)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -127,6 +125,19 @@ def camera_position(env: ReachEnv, camera: str = CAMERA) -> np.ndarray:
     return data.cam_xpos[m.camera(camera).id].copy()
 
 
+def ray_span(
+    camera: jax.Array, ball: jax.Array, low: jax.Array, high: jax.Array
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """The unit ray (3,) from `camera` through `ball`, and the distances along it (scalars) at
+    which it enters and leaves the box [`low`, `high`] (slab intersection; the ball is inside).
+    Leading batch axes broadcast."""
+    u = ball - camera
+    u = u / jnp.linalg.norm(u, axis=-1, keepdims=True)
+    safe = jnp.where(jnp.abs(u) < 1e-9, 1e-9, u)
+    t0, t1 = (low - camera) / safe, (high - camera) / safe
+    return u, jnp.max(jnp.minimum(t0, t1), axis=-1), jnp.min(jnp.maximum(t0, t1), axis=-1)
+
+
 def ray_target(
     camera: jax.Array,
     ball: jax.Array,
@@ -139,12 +150,8 @@ def ray_target(
     before its entry into the box [`low`, `high`] until `tip` is within `ray_capture` of the
     ray, then `sweep_step` beyond the tip's depth along it (at most the ray's exit from the box).
     """
-    u = ball - camera
-    u = u / jnp.linalg.norm(u)
-    safe = jnp.where(jnp.abs(u) < 1e-9, 1e-9, u)
-    t0, t1 = (low - camera) / safe, (high - camera) / safe
-    near = jnp.max(jnp.minimum(t0, t1)) - config.ray_lead_in
-    far = jnp.min(jnp.maximum(t0, t1))
+    u, near, far = ray_span(camera, ball, low, high)
+    near = near - config.ray_lead_in
     depth = jnp.dot(tip - camera, u)
     off_ray = jnp.linalg.norm(tip - (camera + depth * u))
     s = jnp.where(

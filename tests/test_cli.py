@@ -9,11 +9,15 @@ tests are about the shell; tests/test_training.py covers learning.
 from __future__ import annotations
 
 import importlib.util
+import json
 import shutil
 import sys
 from pathlib import Path
 
+import jax
 import pytest
+
+from mjx_reach import detector
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -231,8 +235,6 @@ def test_eval_corrupt_checkpoint(capsys, tiny_run, tmp_path, corrupt):
 def test_eval_of_a_run_saved_by_another_version(capsys, tiny_run, tmp_path):
     """A checkpoint whose config carries another CONFIG_VERSION (its nets may have other input
     sizes) is refused with a message, not a shape error from deep in the restore."""
-    import json
-
     run, state = _broken_copy(tiny_run, tmp_path / "run")
     meta = state.parent / "config" / "metadata"
     config = json.loads(meta.read_text())
@@ -269,12 +271,6 @@ def test_eval_reports_success_and_writes_a_video(capsys, tiny_run, tmp_path):
 def test_detector_run_is_evaluated_with_its_own_copy_of_the_detector(capsys, tmp_path):
     """A pixel run saves its detector in the run directory: eval works after the original
     detector folder is gone (or retrained), with the detector the run was trained with."""
-    import json
-
-    import jax
-
-    from mjx_reach import detector
-
     cfg = detector.DetectorConfig(width_mult=0.25)
     original = tmp_path / "det"
     detector.save_detector(original, cfg, detector.init_params(cfg, jax.random.key(0)))
