@@ -774,8 +774,7 @@ def average_precision(scores: np.ndarray, is_tp: np.ndarray, num_gt: int) -> flo
 DIFFICULT_PIXELS = 4
 """Objects with fewer visible pixels (under a 2x2 patch: almost hidden, or at the frame's edge),
 whose box one pixel of error already takes below IoU 0.5, are "difficult" in the sense of PASCAL
-VOC: `evaluate_detections` also reports AP without them. (Objects are small here: the median
-labelled head shows 13 pixels, the ball 12.)"""
+VOC: `evaluate_detections` also reports AP without them, and the share of such objects."""
 
 
 def _class_ap(
