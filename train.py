@@ -32,7 +32,7 @@ from mjx_reach.env import EnvConfig, ReachEnv, VecReachEnv
 from mjx_reach.pipelines import get_pipeline
 
 CONFIG_VERSION = 2  # 2: the state pipeline observes the tip (its nets take 12 inputs, not 9)
-PIXEL_BUFFER_SIZE = 100_000  # default replay capacity of the pixel pipelines
+PIXEL_BUFFER_SIZE = 100_000  # default replay capacity of the pipelines that store frames
 SPARSE_INIT_ALPHA = 0.01  # default initial temperature with --reward sparse
 
 
@@ -86,7 +86,8 @@ class TrainArgs:
     reward with termination on success cannot outweigh the bonus the agent loses by ending)."""
     buffer_size: int | None = None
     """Override the preset's replay capacity (transitions). Pixel runs store 24.6 kB a frame and
-    default to 1e5 (the paper's): 2.5 GB on the device and in every checkpoint."""
+    default to 1e5 (the paper's): 2.5 GB on the device and in every checkpoint. The detector
+    pipelines store no frames and keep the preset's 1e6."""
     curl: curl.CurlConfig = curl.CurlConfig()
     """CURL encoder, crop and contrastive step (curl pipeline only)."""
     render_backend: Literal["auto", "jax", "pallas", "warp"] = "auto"
@@ -165,8 +166,9 @@ def build_configs(args: TrainArgs) -> tuple[training.TrainConfig, EnvConfig, sac
     overrides["backup_entropy"] = (
         args.reward != "sparse" if args.backup_entropy is None else args.backup_entropy
     )
-    if args.buffer_size is None and get_pipeline(args.pipeline).render:
-        # A 64x64 two-camera frame is 24.6 kB: the paper's 1e5 transitions are 2.5 GB.
+    if args.buffer_size is None and "pixels" in get_pipeline(args.pipeline).obs_keys:
+        # A 64x64 two-camera frame is 24.6 kB: the paper's 1e5 transitions are 2.5 GB. The
+        # detector pipelines render too, but store 8 or 11 floats a step and keep the preset's.
         overrides["buffer_size"] = min(sac_config.buffer_size, PIXEL_BUFFER_SIZE)
     sac_config = dataclasses.replace(sac_config, **overrides)
     if args.checkpoint_every < 0:

@@ -129,6 +129,17 @@ def test_bad_value_with_overwrite_keeps_the_old_run(capsys, tmp_path):
     assert (logdir / "metrics.csv").read_text() == "step\n1\n"
 
 
+@pytest.mark.parametrize(
+    ("pipeline", "capacity"),
+    [("curl", train.PIXEL_BUFFER_SIZE), ("image", train.PIXEL_BUFFER_SIZE), ("pixel", None)],
+)
+def test_replay_capacity_is_cut_only_where_frames_are_stored(pipeline, capacity):
+    args = train.TrainArgs(pipeline=pipeline, detector=Path("det") if pipeline == "pixel" else None)
+    _, _, sac_config = train.build_configs(args)
+    preset = train.cpu_or_gpu_default().buffer_size
+    assert sac_config.buffer_size == (preset if capacity is None else capacity)
+
+
 def test_train_rejects_unknown_pipeline(capsys):
     with pytest.raises(SystemExit) as exc:
         train.main(["--pipeline", "nope"])
