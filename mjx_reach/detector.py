@@ -21,13 +21,15 @@ than `min_pixels` pixels (hidden or out of view) is marked invalid, never invent
 
 `python -m mjx_reach.detector train --steps N --batch-size B --out DIR` trains one, saves an
 Orbax checkpoint in DIR/checkpoints and reports AP@0.5 per class and the ball-centre error on
-held-out frames; `load_detector(DIR)` reads it back.
+held-out frames; `python -m mjx_reach.detector eval --detector DIR` scores a saved one again on
+the same frames, and `load_detector(DIR)` reads it back.
 
 Measured on a 2-core CPU (batch 32, lr 3e-3 with cosine decay, 1024 held-out nominal frames):
 alpha 1.0, 2000 steps (268 s): AP@0.5 head 0.853, ball 0.954, median ball-centre error 0.18 px;
 alpha 0.5, 3000 steps (383 s): head 0.764, ball 0.956, 0.19 px. The misses are mostly partial
-views of a few pixels (boxes under ~15 px^2). The targets (AP >= 0.95 for both, <= 1 px) are
-for a longer GPU run, e.g. `--steps 20000 --batch-size 256`.
+views of a few pixels (boxes under ~15 px^2). The targets (AP >= 0.95 for both, <= 1 px) take a
+longer GPU run: alpha 1.0, `--steps 20000 --batch-size 256` on one H100 gave head 0.985, ball
+0.988, 0.06 px on 4,096 frames (docs/RESULTS.md).
 """
 
 from __future__ import annotations
@@ -955,8 +957,7 @@ def train(
     from mjx_reach import checkpoint
 
     run_dir = checkpoint.prepare_run_dir(out, overwrite=overwrite)
-    key = jax.random.key(seed)
-    k_init, k_train, k_eval = jax.random.split(key, 3)
+    k_init, k_train, k_eval = _run_keys(seed)
     state = init_train_state(cfg, k_init)
     chunk = max(1, min(chunk, steps))
     step_chunk = make_train_chunk(cfg, batch_size, chunk)
@@ -980,6 +981,29 @@ def train(
     return result
 
 
+def _run_keys(seed: int) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Init, training and held-out keys of a run of `seed` (`eval` reuses the held-out one)."""
+    k_init, k_train, k_eval = jax.random.split(jax.random.key(seed), 3)
+    return k_init, k_train, k_eval
+
+
+def evaluate_saved(directory: str | Path, num_frames: int, seed: int = 0) -> dict[str, float]:
+    """`evaluate` of the detector saved in `directory` on the held-out frames that `train` with
+    `seed` reports on (so a run cut short before its report can still be scored)."""
+    cfg, params = load_detector(directory)
+    return evaluate(cfg, params, _run_keys(seed)[2], num_frames)
+
+
+def _summary(result: dict[str, float]) -> str:
+    return (
+        f"AP@0.5 head {result['eval/ap50_head']:.3f}, ball {result['eval/ap50_ball']:.3f} "
+        f"(without objects under {DIFFICULT_PIXELS} visible pixels: head "
+        f"{result['eval/ap50_head_visible']:.3f}, ball {result['eval/ap50_ball_visible']:.3f}); "
+        f"median ball-centre error {result['eval/ball_center_err_median_px']:.2f} px "
+        f"on {int(result['eval/frames'])} held-out frames"
+    )
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m mjx_reach.detector", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -999,7 +1023,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     p.add_argument("--chunk", type=int, default=25, help="train steps per jitted call")
     p.add_argument("--eval-frames", type=int, default=1024)
+    e = sub.add_parser("eval", help="score a saved detector on held-out frames")
+    e.add_argument("--detector", required=True, help="the --out DIR of `train`")
+    e.add_argument("--frames", type=int, default=1024)
+    e.add_argument("--seed", type=int, default=0, help="the run's seed: the same held-out frames")
+    e.add_argument("--save", action="store_true", help="write DIR/eval.json (never replaced)")
     args = parser.parse_args(argv)
+    if args.command == "eval":
+        return _eval_command(args)
     cfg = DetectorConfig(
         width_mult=args.width_mult,
         learning_rate=args.learning_rate,
@@ -1016,13 +1047,29 @@ def main(argv: Sequence[str] | None = None) -> int:
         eval_frames=args.eval_frames,
     )
     print(json.dumps(result, indent=2))
-    print(
-        f"AP@0.5 head {result['eval/ap50_head']:.3f}, ball {result['eval/ap50_ball']:.3f} "
-        f"(without objects under {DIFFICULT_PIXELS} visible pixels: head "
-        f"{result['eval/ap50_head_visible']:.3f}, ball {result['eval/ap50_ball_visible']:.3f}); "
-        f"median ball-centre error {result['eval/ball_center_err_median_px']:.2f} px "
-        f"on {int(result['eval/frames'])} held-out frames"
-    )
+    print(_summary(result))
+    return 0
+
+
+def _eval_command(args: argparse.Namespace) -> int:
+    from mjx_reach import checkpoint
+
+    report = Path(args.detector) / "eval.json"
+    if args.frames < 1:
+        print(f"error: --frames must be >= 1, got {args.frames}", file=sys.stderr)
+        return 2
+    if args.save and report.exists():
+        print(f"error: {report} exists; move it away to save a new report", file=sys.stderr)
+        return 2
+    try:
+        result = evaluate_saved(args.detector, args.frames, args.seed)
+    except checkpoint.CheckpointError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps(result, indent=2))
+    print(_summary(result))
+    if args.save:
+        report.write_text(json.dumps(result, indent=2))
     return 0
 
 

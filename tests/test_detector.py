@@ -229,6 +229,18 @@ def test_cli_train_saves_and_reports(tmp_path, capsys):
     with pytest.raises(checkpoint.RunDirError):  # no silent overwrite of a finished run
         D.main(argv)
 
+    # `eval` scores the saved detector on the same held-out frames as train's report.
+    capsys.readouterr()
+    assert D.main(["eval", "--detector", str(out), "--frames", "4"]) == 0
+    printed = capsys.readouterr().out
+    rescored = json.loads(printed[: printed.rindex("}") + 1])
+    for name, value in rescored.items():
+        np.testing.assert_allclose(value, result[name], rtol=1e-5, err_msg=name)
+    assert D.main(["eval", "--detector", str(out), "--frames", "4", "--save"]) == 2
+    assert "eval.json exists" in capsys.readouterr().err
+    assert D.main(["eval", "--detector", str(tmp_path / "none"), "--frames", "4"]) == 2
+    assert "python -m mjx_reach.detector train" in capsys.readouterr().err
+
 
 def test_ap_sets_aside_difficult_objects():
     """Three frames, one head each: two found exactly, one (2 visible pixels) missed by its only
