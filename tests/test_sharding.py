@@ -30,7 +30,7 @@ RTOL, ATOL = 1e-4, 1e-5
 EPOCHS = 3
 
 SCRIPT = textwrap.dedent(
-    """
+    r"""
     import json, re, sys, tempfile
 
     import jax
@@ -126,7 +126,7 @@ SCRIPT = textwrap.dedent(
 
     # Collectives of the compiled 2-device epoch: (op, result shapes) of each.
     hlo = epochs[2].lower(states[2]).compile().as_text()
-    op = r"= (.+?) (all-gather|all-to-all|collective-permute|all-reduce)(?:-start)?\\("
+    op = r"= (.+?) (all-gather|all-to-all|collective-permute|all-reduce)(?:-start)?\("
     report["collectives"] = [[m.group(2), m.group(1)] for m in re.finditer(op, hlo)]
     # The critic's first layer (32 wide) on this device's rows: B/2 = 8 when split, else 16.
     report["critic_dot_rows"] = sorted(
