@@ -80,7 +80,9 @@ class TrainArgs:
     """Override the temperature's entropy target (default -|A| = -6)."""
     bc_weight: float = 0.0
     """Behaviour cloning of the demo share of every batch (TD3+BC's scale-free weight; needs
-    --demo-mode separate); 0: off."""
+    --demo-mode separate); 0: off. Pair it with a lower --target-entropy (the pixel recipe: 10
+    and -18): cloning holds the entropy under the default target, and the temperature then
+    climbs until the run collapses (docs/RESULTS.md)."""
     backup_entropy: bool | None = None
     """Entropy bonus in the critic target; default on, except off for --reward sparse (a sparse
     reward with termination on success cannot outweigh the bonus the agent loses by ending)."""

@@ -99,7 +99,8 @@ class SACConfig:
     bc_weight: float = 0.0
     """Behaviour cloning on the batch's demo rows (`batch["demo"]`), TD3+BC's way (Fujimoto & Gu
     2021): the actor loss adds `bc_weight * sg(mean |min Q|) * mean ||a - a_demo||^2`, so the
-    weight is free of the reward's scale. 0: off."""
+    weight is free of the reward's scale. 0: off. Cloning lowers the policy's entropy, so set
+    `target_entropy` below it (the pixel recipe: -18), or alpha climbs against the gap."""
 
     @classmethod
     def paper(cls, **overrides: Any) -> SACConfig:
