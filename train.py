@@ -34,6 +34,7 @@ from mjx_reach.pipelines import get_pipeline
 CONFIG_VERSION = 2  # 2: the state pipeline observes the tip (its nets take 12 inputs, not 9)
 PIXEL_BUFFER_SIZE = 100_000  # default replay capacity of the pipelines that store frames
 SPARSE_INIT_ALPHA = 0.01  # default initial temperature with --reward sparse
+BC_TARGET_ENTROPY = -18.0  # default entropy target with --bc-weight: -3 per action dimension
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,12 +78,13 @@ class TrainArgs:
     reward of 1 per success is 100x smaller than the continuous bonus, and at 0.2 the entropy
     term outweighs it for the whole run (measured in docs/RESULTS.md)."""
     target_entropy: float | None = None
-    """Override the temperature's entropy target (default -|A| = -6)."""
+    """The temperature's entropy target; default -|A| = -6, except -18 with --bc-weight: cloning
+    holds the entropy under -6, and against that target alpha climbs until the run collapses
+    (docs/RESULTS.md)."""
     bc_weight: float = 0.0
     """Behaviour cloning of the demo share of every batch (TD3+BC's scale-free weight; needs
-    --demo-mode separate); 0: off. Pair it with a lower --target-entropy (the pixel recipe: 10
-    and -18): cloning holds the entropy under the default target, and the temperature then
-    climbs until the run collapses (docs/RESULTS.md)."""
+    --demo-mode separate); 0: off. The pixel recipe uses 10 (with the entropy target it implies,
+    see --target-entropy)."""
     backup_entropy: bool | None = None
     """Entropy bonus in the critic target; default on, except off for --reward sparse (a sparse
     reward with termination on success cannot outweigh the bonus the agent loses by ending)."""
@@ -158,6 +160,8 @@ def build_configs(args: TrainArgs) -> tuple[training.TrainConfig, EnvConfig, sac
         overrides["init_alpha"] = SPARSE_INIT_ALPHA
     if args.target_entropy is not None:
         overrides["target_entropy"] = args.target_entropy
+    elif args.bc_weight:
+        overrides["target_entropy"] = BC_TARGET_ENTROPY
     if args.bc_weight:
         if args.bc_weight < 0 or args.demo_mode != "separate" or not args.demos:
             raise ValueError(

@@ -140,6 +140,20 @@ def test_replay_capacity_is_cut_only_where_frames_are_stored(pipeline, capacity)
     assert sac_config.buffer_size == (preset if capacity is None else capacity)
 
 
+@pytest.mark.parametrize(
+    ("flags", "target"),
+    [
+        ({}, None),
+        ({"bc_weight": 10.0}, train.BC_TARGET_ENTROPY),
+        ({"bc_weight": 10.0, "target_entropy": -9.0}, -9.0),
+    ],
+)
+def test_behaviour_cloning_lowers_the_entropy_target_unless_given(flags, target):
+    args = train.TrainArgs(demos=4, demo_mode="separate", **flags)
+    _, _, sac_config = train.build_configs(args)
+    assert sac_config.target_entropy == target
+
+
 def test_train_rejects_unknown_pipeline(capsys):
     with pytest.raises(SystemExit) as exc:
         train.main(["--pipeline", "nope"])
