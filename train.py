@@ -160,8 +160,6 @@ def build_configs(args: TrainArgs) -> tuple[training.TrainConfig, EnvConfig, sac
         overrides["init_alpha"] = SPARSE_INIT_ALPHA
     if args.target_entropy is not None:
         overrides["target_entropy"] = args.target_entropy
-    elif args.bc_weight:
-        overrides["target_entropy"] = BC_TARGET_ENTROPY
     if args.bc_weight:
         if args.bc_weight < 0 or args.demo_mode != "separate" or not args.demos:
             raise ValueError(
@@ -169,6 +167,7 @@ def build_configs(args: TrainArgs) -> tuple[training.TrainConfig, EnvConfig, sac
                 "pass --demos N --demo-mode separate"
             )
         overrides["bc_weight"] = args.bc_weight
+        overrides.setdefault("target_entropy", BC_TARGET_ENTROPY)
     overrides["backup_entropy"] = (
         args.reward != "sparse" if args.backup_entropy is None else args.backup_entropy
     )

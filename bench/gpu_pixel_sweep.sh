@@ -10,6 +10,9 @@
 #    env step (G), behaviour cloning (--bc-weight) and the temperature's entropy target. Their
 #    wall clocks are shared-GPU figures.
 # At most 8 files come back: five CSVs, two detector tars (checkpoint + eval.json), logs.txt.
+# On the H100 of docs/RESULTS.md the limits below cut off detector 1's report (score its saved
+# checkpoint with `python -m mjx_reach.detector eval --frames 4096`), the wider detector and two
+# of the runs without cloning; docs/RESULTS.md quotes what came back.
 source bench/gpu_setup.sh
 DET_STEPS=${DET_STEPS:-20000}
 
