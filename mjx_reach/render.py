@@ -51,6 +51,7 @@ import mujoco
 import numpy as np
 from flax import struct
 from mujoco import mjx
+from mujoco.mjx._src import math as mjx_math
 
 PLANE = int(mujoco.mjtGeom.mjGEOM_PLANE)
 SPHERE = int(mujoco.mjtGeom.mjGEOM_SPHERE)
@@ -547,6 +548,13 @@ def _make_warp_renderer(
         }
     )
 
+    # mujoco-mjx 4.1's Warp renderer reads geom orientations as quaternions (`_impl.geom_xquat`),
+    # 3.17's as matrices (`geom_xmat`). MuJoCo's own rule gives the quaternion exactly: the
+    # body's orientation times the geom's local one.
+    geom_quat = jnp.asarray(m.geom_quat, jnp.float32)
+    geom_body = jnp.asarray(m.geom_bodyid)
+    reads_quat = hasattr(template._impl, "geom_xquat")
+
     def fn(data: mjx.Data) -> Frames:
         d = template.replace(
             geom_xpos=data.geom_xpos,
@@ -554,6 +562,11 @@ def _make_warp_renderer(
             cam_xpos=data.cam_xpos,
             cam_xmat=data.cam_xmat,
         )
+        if reads_quat:
+            body_quat = data.xquat[:, geom_body]  # (B, ngeom, 4)
+            local = jnp.broadcast_to(geom_quat, body_quat.shape)
+            xquat = jax.vmap(jax.vmap(mjx_math.quat_mul))(body_quat, local)
+            d = d.tree_replace({"_impl.geom_xquat": xquat})
         d = mjx.refit_bvh(m_warp, d, ctx)
         rgb_p, depth_p, seg_p, _ = mjx.render_with_segmentation(m_warp, d, ctx)
 
