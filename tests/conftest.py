@@ -5,12 +5,49 @@ use these fixtures instead of jitting their own. The jitted functions count thei
 test can check that it did not make them recompile.
 """
 
-import pytest
-from jit_count import CountingJit
+import os
+import subprocess
+import sys
+
+os.environ.setdefault("MUJOCO_GL", "osmesa")  # headless MuJoCo renderer; read when mujoco loads
+
+import pytest  # noqa: E402
+from jit_count import CountingJit  # noqa: E402
 
 from mjx_reach.env import EnvConfig, ReachEnv, VecReachEnv
 
 NUM_ENVS = 4
+
+# Opens a 1x1 context the way `mujoco.Renderer` does; run apart, so a failure cannot leave a
+# half-loaded GL library in the test process. It prints only the error (os._exit skips the
+# context's __del__, which adds a second, misleading one).
+_GL_PROBE = """
+import os, mujoco
+try:
+    c = mujoco.GLContext(1, 1)
+    c.make_current()
+    c.free()
+except Exception as e:
+    print(f"{type(e).__name__}: {e}", flush=True)
+    os._exit(1)
+"""
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Stop at collection, in one line, when tests that need MuJoCo's renderer cannot get GL."""
+    if not any(item.get_closest_marker("mujoco_gl") for item in items):
+        return
+    gl = os.environ["MUJOCO_GL"]
+    probe = subprocess.run([sys.executable, "-c", _GL_PROBE], capture_output=True, text=True)
+    if probe.returncode != 0:
+        error = (probe.stdout.strip() or probe.stderr.strip() or "no error text").splitlines()[-1]
+        error = error.split(". ")[0]  # the first sentence names the missing library
+        pytest.exit(
+            f"MuJoCo's OpenGL renderer cannot start with MUJOCO_GL={gl} ({error[:160]}): "
+            "install OSMesa (apt-get install libosmesa6), or set MUJOCO_GL=egl where a GPU "
+            "driver is present; or deselect these tests with -m 'not mujoco_gl'",
+            returncode=pytest.ExitCode.USAGE_ERROR,
+        )
 
 
 @pytest.fixture(scope="session")

@@ -6,24 +6,19 @@ One batch of random states and one jitted renderer are shared by the whole modul
 most of the cost on CPU).
 """
 
-import importlib
-import os
 import sys
 import types
+from importlib.resources import files
 
-os.environ.setdefault("MUJOCO_GL", "osmesa")  # headless MuJoCo renderer; read when mujoco loads
+import jax
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+from primitives_scene import PRIMITIVES_XML
 
-from importlib.resources import files  # noqa: E402
-
-import jax  # noqa: E402
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
-from mujoco import mjx  # noqa: E402
-from primitives_scene import PRIMITIVES_XML  # noqa: E402
-
-from mjx_reach import render  # noqa: E402
-from mjx_reach.env import make_pose_sampler  # noqa: E402
+from mjx_reach import render
+from mjx_reach.env import make_pose_sampler
 
 SIZE = 64  # the env's image size; the ball spans ~10-40 pixels of the front camera
 N_STATES = 20
@@ -33,15 +28,7 @@ BALL_LOW, BALL_HIGH = (0.15, -0.25, 0.05), (0.4, 0.25, 0.35)
 
 
 def _mujoco_renderer(m: mujoco.MjModel, height: int, width: int) -> mujoco.Renderer:
-    """`mujoco.Renderer` with segmentation on, on the GL backend named by MUJOCO_GL.
-
-    MuJoCo picks its GL backend when `mujoco` is first imported; another test module (or
-    conftest) may have imported it before MUJOCO_GL was set here, so reload that choice.
-    """
-    from mujoco.rendering.classic import gl_context
-
-    if os.environ["MUJOCO_GL"].lower().strip() != gl_context._MUJOCO_GL:
-        importlib.reload(gl_context)
+    """`mujoco.Renderer` with segmentation on, on the GL backend conftest sets (MUJOCO_GL)."""
     renderer = mujoco.Renderer(m, height, width)
     renderer.enable_segmentation_rendering()
     return renderer
@@ -229,6 +216,7 @@ def test_depth_is_planar_distance(mj_model, states, frames):
     )
 
 
+@pytest.mark.mujoco_gl
 def test_segmentation_matches_mujoco_renderer(mujoco_seg, frames):
     """(b) Per-object mask IoU >= 0.9 against MuJoCo's OpenGL renderer, both cameras."""
     worst = []
@@ -270,6 +258,7 @@ def test_warp_missing_gives_install_hint(mj_model, monkeypatch):
         render.make_batch_renderer(mj_model, 8, 8, 2, backend="opengl")
 
 
+@pytest.mark.mujoco_gl
 def test_all_primitive_types_match_mujoco():
     """Sphere, capsule, box, cylinder, ellipsoid and plane against MuJoCo on a non-square image;
     a group-3 geom and a transparent one are not rendered."""
