@@ -4,7 +4,9 @@ Prints, in one run, for each env count: MJX physics alone, MJX physics + the pur
 MJX physics + the same caster as a fused Pallas kernel (`render_backend="pallas"`), MJX physics +
 MJX's Warp renderer (where warp-lang is installed), and the baseline a user would otherwise pick:
 the same scene stepped by MuJoCo on the CPU and drawn by `mujoco.Renderer` (one thread, EGL or
-OSMesa), with each figure's ratio to that baseline.
+OSMesa), with each figure's ratio to that baseline. The baseline line names the GL renderer that
+drew it; where that is a software rasteriser (Mesa's llvmpipe, as on a machine without a GPU) or
+GL cannot start at all, the ratios are left out: they would measure the rasteriser, not MuJoCo.
 
     python bench/env_throughput.py --num-envs 16 64            # CPU
     python bench/env_throughput.py --num-envs 256 1024 4096 8192  # GPU
@@ -54,8 +56,12 @@ def time_mjx(config: EnvConfig, num_envs: int, steps: int, repeats: int) -> tupl
     return num_envs * steps / best, compile_s
 
 
-def time_mujoco_cpu(config: EnvConfig, num_envs: int, steps: int) -> float:
-    """Env steps/s of MuJoCo on the CPU + `mujoco.Renderer` for both cameras, one thread."""
+SOFTWARE_GL = ("llvmpipe", "softpipe", "swrast")  # Mesa's CPU rasterisers
+
+
+def time_mujoco_cpu(config: EnvConfig, num_envs: int, steps: int) -> tuple[float, str]:
+    """(env steps/s, GL renderer name) of MuJoCo on the CPU + `mujoco.Renderer` for both
+    cameras, one thread."""
     env = ReachEnv(config)
     model = env.mj_model
     datas = [mujoco.MjData(model) for _ in range(num_envs)]
@@ -65,6 +71,11 @@ def time_mujoco_cpu(config: EnvConfig, num_envs: int, steps: int) -> float:
         mujoco.mj_forward(model, data)
     renderer = mujoco.Renderer(model, config.image_size, config.image_size)
     try:
+        renderer.update_scene(datas[0], camera=CAMERAS[0])
+        renderer.render()  # makes its context current, so GL can name itself
+        from OpenGL import GL
+
+        gl_name = GL.glGetString(GL.GL_RENDERER).decode()
         start = time.perf_counter()
         for _ in range(steps):
             for data in datas:
@@ -77,7 +88,7 @@ def time_mujoco_cpu(config: EnvConfig, num_envs: int, steps: int) -> float:
         elapsed = time.perf_counter() - start
     finally:
         renderer.close()
-    return num_envs * steps / elapsed
+    return num_envs * steps / elapsed, gl_name
 
 
 def main() -> None:
@@ -94,11 +105,21 @@ def main() -> None:
     print(f"jax {jax.__version__} on {device.platform}: {device.device_kind}")
     print(f"mujoco {mujoco.__version__}, MUJOCO_GL={os.environ['MUJOCO_GL']}")
     base = EnvConfig(image_size=args.image_size)
-    baseline = time_mujoco_cpu(base, args.baseline_envs, args.baseline_steps)
-    print(
-        f"baseline: MuJoCo CPU + mujoco.Renderer (1 thread, 2 cameras "
-        f"{args.image_size}x{args.image_size}): {baseline:,.0f} env steps/s"
-    )
+    what = f"MuJoCo CPU + mujoco.Renderer (1 thread, 2 cameras {args.image_size}x{args.image_size})"
+    try:
+        baseline, gl_name = time_mujoco_cpu(base, args.baseline_envs, args.baseline_steps)
+    except Exception as e:  # no GL library, no display, no driver: the MJX figures still stand
+        print(
+            f"baseline: skipped, {what} cannot start with MUJOCO_GL={os.environ['MUJOCO_GL']} "
+            f"({type(e).__name__}: {str(e).split('. ')[0][:120]}); install EGL (Debian libegl1) "
+            "or OSMesa (libosmesa6, MUJOCO_GL=osmesa) for it"
+        )
+        baseline = None
+    else:
+        print(f"baseline: {what}, drawn by {gl_name}: {baseline:,.0f} env steps/s")
+        if any(name in gl_name.lower() for name in SOFTWARE_GL):
+            print("ratios left out: the baseline was drawn by a software rasteriser")
+            baseline = None
     backends = {"physics only": EnvConfig(image_size=args.image_size)}
     backends["jax caster"] = EnvConfig(image_size=args.image_size, render=True)
     if jax.default_backend() == "gpu":  # the fused Pallas kernel is a Triton kernel
@@ -121,9 +142,11 @@ def main() -> None:
         cells = []
         for config in backends.values():
             rate, compile_s = time_mjx(config, num_envs, args.steps, args.repeats)
-            cells.append(f"{rate:>11,.0f}/s {rate / baseline:>7.1f}x c{compile_s:>4.0f}s")
+            ratio = f"{rate / baseline:>7.1f}x" if baseline else ""
+            cells.append(f"{rate:>11,.0f}/s {ratio} c{compile_s:>4.0f}s")
         print(f"{num_envs:>6} | " + " | ".join(f"{c:>28}" for c in cells), flush=True)
-    print("cells: env steps/s, ratio to the MuJoCo CPU baseline, compile seconds")
+    ratio = ", ratio to the MuJoCo CPU baseline" if baseline else ""
+    print(f"cells: env steps/s{ratio}, compile seconds")
 
 
 if __name__ == "__main__":
