@@ -26,7 +26,17 @@ import numpy as np
 import tyro
 from tqdm import tqdm
 
-from mjx_reach import checkpoint, curl, detector, evaluation, logs, sac, sharding, training
+from mjx_reach import (
+    checkpoint,
+    compilation,
+    curl,
+    detector,
+    evaluation,
+    logs,
+    sac,
+    sharding,
+    training,
+)
 from mjx_reach.detector_obs import Detector
 from mjx_reach.env import EnvConfig, ReachEnv, VecReachEnv
 from mjx_reach.pipelines import get_pipeline
@@ -117,6 +127,10 @@ class TrainArgs:
     """Multi-host run: call `jax.distributed.initialize()` first (coordinator, process count and
     id from the cluster's environment, e.g. SLURM, or JAX_COORDINATOR_ADDRESS,
     JAX_NUM_PROCESSES, JAX_PROCESS_ID); the mesh then spans every host's devices."""
+    compile_cache: bool = True
+    """Keep compiled programs in JAX's persistent cache, so a second run of the same
+    configuration skips compiling: in $MJX_REACH_COMPILE_CACHE, else ~/.cache/mjx_reach/jax
+    (safe to delete); MJX_REACH_COMPILE_CACHE=off also turns it off."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -135,6 +149,10 @@ class EvalArgs:
     """Replace an existing --video file."""
     seed: int = 1_000_003
     """PRNG seed of the evaluation episodes (different from training's by default)."""
+    compile_cache: bool = True
+    """Keep compiled programs in JAX's persistent cache, so a second run of the same
+    configuration skips compiling: in $MJX_REACH_COMPILE_CACHE, else ~/.cache/mjx_reach/jax
+    (safe to delete); MJX_REACH_COMPILE_CACHE=off also turns it off."""
 
 
 def build_configs(args: TrainArgs) -> tuple[training.TrainConfig, EnvConfig, sac.SACConfig]:
@@ -295,6 +313,8 @@ def train(args: TrainArgs) -> None:
         jax.distributed.initialize()
     if args.resume and args.logdir is None:
         raise ValueError("--resume needs --logdir: the run directory to continue")
+    if args.compile_cache:
+        compilation.enable_cache()
     # Check every flag before touching the disk: a rejected command must neither create a run
     # directory nor, with --overwrite, clear an earlier run's.
     train_config, env_config, sac_config = build_configs(args)
@@ -352,6 +372,10 @@ def run(args: TrainArgs, mesh: jax.sharding.Mesh, fresh: training.Trainer | None
         f"on {mesh.size} x {device.platform} ({device.device_kind}); run directory {logdir}"
     )
     start = time.perf_counter()
+    # Where the time goes: compiling (or loading from the cache), recording demos (the rest of
+    # init), learning (the rest of the epochs).
+    compiled_at_start = compilation.compile_stats()
+    demos_s = learning_s = 0.0
     if args.resume:
         # Read straight into this run's layout, whatever device count saved it.
         abstract = sharding.with_shardings(checkpoint.abstract_state(shapes), layout)
@@ -360,7 +384,10 @@ def run(args: TrainArgs, mesh: jax.sharding.Mesh, fresh: training.Trainer | None
     else:
         if cfg.demos:
             print(f"recording {cfg.demo_envs} expert demos ...")
-        state = jax.jit(trainer.init, out_shardings=layout)(key)
+        state = jax.block_until_ready(jax.jit(trainer.init, out_shardings=layout)(key))
+        demos_s = (
+            time.perf_counter() - start - (compilation.compile_stats() - compiled_at_start).seconds
+        )
         epoch = 0
     config_json = configs_to_json(trainer)
     (logdir / "config.json").write_text(json.dumps(config_json, indent=2))
@@ -376,10 +403,12 @@ def run(args: TrainArgs, mesh: jax.sharding.Mesh, fresh: training.Trainer | None
         ) as bar,
     ):
         while finished < cfg.episodes:
-            tick = time.perf_counter()
+            tick, compiled_before = time.perf_counter(), compilation.compile_stats()
             state, metrics = epoch_fn(state)
             metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
-            seconds = time.perf_counter() - tick
+            compiled = compilation.compile_stats()
+            seconds = time.perf_counter() - tick - (compiled - compiled_before).seconds
+            learning_s += seconds
             epoch += 1
             check_finite(metrics, epoch, saver)
             steps = cfg.steps_per_epoch * cfg.num_envs
@@ -391,6 +420,10 @@ def run(args: TrainArgs, mesh: jax.sharding.Mesh, fresh: training.Trainer | None
                 / seconds
             )
             metrics["perf/wall_clock_s"] = time.perf_counter() - start
+            metrics["perf/compile_s"] = (compiled - compiled_at_start).seconds
+            metrics["perf/compile_cache_hits"] = (compiled - compiled_at_start).cache_hits
+            metrics["perf/demos_s"] = demos_s
+            metrics["perf/learning_s"] = learning_s
             logger.log(int(metrics["env_steps"]), metrics)
             done_now = int(metrics["episodes"])
             bar.update(min(done_now, cfg.episodes) - min(finished, cfg.episodes))
@@ -409,11 +442,17 @@ def run(args: TrainArgs, mesh: jax.sharding.Mesh, fresh: training.Trainer | None
         logdir / "success.png",
         title=f"{cfg.pipeline} pipeline, {trainer.env_config.reward} reward",
     )
+    compiled = compilation.compile_stats() - compiled_at_start
     wall = time.perf_counter() - start
     print(
         f"done: {finished} episodes in {wall:.0f} s; success rate over the last "
         f"{min(finished, cfg.success_window)} episodes {metrics['episode/success_rate']:.1%}, "
         f"final distance {metrics['episode/final_distance']:.3f} m"
+    )
+    print(
+        f"time: compile {compiled.seconds:.0f} s ({compiled.cache_hits} programs from the "
+        f"compile cache, {compiled.cache_writes} added), demos {demos_s:.0f} s, "
+        f"learning {learning_s:.0f} s"
     )
     print(f"checkpoints in {ckpt_dir}, metrics in {logdir / 'metrics.csv'}, plot {plot}")
 
@@ -421,6 +460,8 @@ def run(args: TrainArgs, mesh: jax.sharding.Mesh, fresh: training.Trainer | None
 def evaluate(args: EvalArgs) -> None:
     if args.episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
+    if args.compile_cache:
+        compilation.enable_cache()
     if args.video is not None and args.video.exists() and not args.overwrite:
         raise FileExistsError(f"--video {args.video} exists; pass --overwrite to replace it")
     ckpt_dir = args.checkpoint

@@ -10,6 +10,8 @@ import subprocess
 import sys
 
 os.environ.setdefault("MUJOCO_GL", "osmesa")  # headless MuJoCo renderer; read when mujoco loads
+# In-process runs leave the user's compile cache alone; test_compile_cache runs its own.
+os.environ["MJX_REACH_COMPILE_CACHE"] = "off"
 
 import pytest  # noqa: E402
 from jit_count import CountingJit  # noqa: E402

@@ -1,0 +1,107 @@
+"""JAX's persistent compilation cache, and where a run's compile time goes.
+
+Compiling the init (demo recording included) and the epoch is most of a short run (on one H200,
+44-143 s before the first epoch is logged). JAX can keep compiled executables on disk, keyed by
+the program, its shapes, the XLA flags, the JAX version and the device, so a second run of the
+same configuration loads them instead of compiling. `enable_cache` turns that on (train.py does,
+by default); `compile_stats` adds up the seconds JAX spends tracing, lowering and compiling (or
+loading from the cache), so the host loop can report compile time apart from the rest.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from pathlib import Path
+
+import jax
+from jax import monitoring
+
+CACHE_ENV = "MJX_REACH_COMPILE_CACHE"
+"""Environment variable: a directory for the cache, or 0 / off / false to turn it off."""
+_OFF = ("0", "off", "false", "no")
+CACHE_MAX_BYTES = 4 << 30  # least recently used entries go past this (JAX's own eviction)
+MIN_COMPILE_SECS = 0.5  # programs quicker to compile than this are not worth a disk entry
+
+# JAX's own monitoring events: time spent turning a jitted call into an executable.
+_COMPILE_EVENTS = (
+    "/jax/core/compile/jaxpr_trace_duration",
+    "/jax/core/compile/jaxpr_to_mlir_module_duration",
+    "/jax/core/compile/backend_compile_duration",  # includes reading a persistent cache hit
+)
+_CACHE_HIT = "/jax/compilation_cache/cache_hits"
+_CACHE_WRITE = "/jax/compilation_cache/cache_misses"  # recorded when a new entry is written
+
+
+def default_cache_dir() -> Path:
+    """`$MJX_REACH_COMPILE_CACHE` if it names a directory, else `$XDG_CACHE_HOME/mjx_reach/jax`
+    (`~/.cache/mjx_reach/jax`)."""
+    named = os.environ.get(CACHE_ENV, "")
+    if named and named.lower() not in _OFF:
+        return Path(named).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base) / "mjx_reach" / "jax"
+
+
+def cache_disabled_by_env() -> bool:
+    return os.environ.get(CACHE_ENV, "").lower() in _OFF
+
+
+def enable_cache(directory: Path | None = None) -> Path | None:
+    """Turn JAX's persistent compilation cache on in `directory` (default `default_cache_dir()`).
+
+    Returns the directory, or None where `MJX_REACH_COMPILE_CACHE` turns the cache off. Call it
+    before the first jitted call: JAX decides whether to use the cache once per process.
+    """
+    if cache_disabled_by_env():
+        return None
+    directory = directory or default_cache_dir()
+    directory.mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(directory))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_COMPILE_SECS)
+    jax.config.update("jax_compilation_cache_max_size", CACHE_MAX_BYTES)
+    return directory
+
+
+@dataclasses.dataclass(frozen=True)
+class CompileStats:
+    """Seconds JAX spent tracing, lowering and compiling (or loading from the persistent cache),
+    and the cache's hits and writes. Subtract two to get what happened between them."""
+
+    seconds: float = 0.0
+    cache_hits: int = 0
+    cache_writes: int = 0
+
+    def __sub__(self, other: CompileStats) -> CompileStats:
+        return CompileStats(
+            self.seconds - other.seconds,
+            self.cache_hits - other.cache_hits,
+            self.cache_writes - other.cache_writes,
+        )
+
+
+_totals = {"seconds": 0.0, "cache_hits": 0, "cache_writes": 0}
+_listening = False
+
+
+def _on_duration(event: str, seconds: float, **_: object) -> None:
+    if event in _COMPILE_EVENTS:
+        _totals["seconds"] += seconds
+
+
+def _on_event(event: str, **_: object) -> None:
+    if event == _CACHE_HIT:
+        _totals["cache_hits"] += 1
+    elif event == _CACHE_WRITE:
+        _totals["cache_writes"] += 1
+
+
+def compile_stats() -> CompileStats:
+    """This process's compile totals, counted from the first call (which starts listening to
+    JAX's monitoring events)."""
+    global _listening
+    if not _listening:
+        monitoring.register_event_duration_secs_listener(_on_duration)
+        monitoring.register_event_listener(_on_event)
+        _listening = True
+    return CompileStats(**_totals)

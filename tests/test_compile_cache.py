@@ -1,0 +1,66 @@
+"""JAX's persistent compilation cache through train.py: a second run of the same configuration
+loads every program it compiles from the cache and writes none; turned off, nothing is cached.
+
+Each run is its own process (JAX decides once per process whether to use the cache), on the
+tiny CLI configuration of test_cli.
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+from mjx_reach import compilation
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ["--num-envs", "2", "--episodes", "2", "--steps-per-epoch", "20", "--batch-size", "8"]
+
+
+def _train(logdir: Path, cache: str, *flags: str) -> dict[str, float]:
+    """Run train.py; the last metrics.csv row."""
+    env = {**os.environ, "MJX_REACH_COMPILE_CACHE": cache}
+    done = subprocess.run(
+        [sys.executable, "train.py", *TINY, "--logdir", str(logdir), *flags],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "time: compile" in done.stdout, done.stdout
+    with open(logdir / "metrics.csv") as f:
+        return {k: float(v) for k, v in list(csv.DictReader(f))[-1].items() if v}
+
+
+def test_second_run_loads_every_program_from_the_cache(tmp_path):
+    cache = tmp_path / "cache"
+    first = _train(tmp_path / "a", str(cache))
+    entries = sorted(p.name for p in cache.glob("*-cache"))
+    assert any(e.startswith("jit_epoch") for e in entries), entries
+    second = _train(tmp_path / "b", str(cache))
+    assert sorted(p.name for p in cache.glob("*-cache")) == entries  # nothing new compiled
+    assert second["perf/compile_cache_hits"] >= len(entries) > 0
+    assert first["perf/compile_cache_hits"] == 0
+    assert second["perf/compile_s"] < first["perf/compile_s"]
+
+
+def test_no_compile_cache_flag(tmp_path):
+    cache = tmp_path / "cache"
+    run = _train(tmp_path / "a", str(cache), "--no-compile-cache")
+    assert not cache.exists()
+    assert run["perf/compile_cache_hits"] == 0
+
+
+def test_env_turns_the_cache_off(monkeypatch, tmp_path):
+    for word in ("off", "0", "False"):
+        monkeypatch.setenv(compilation.CACHE_ENV, word)
+        assert compilation.enable_cache(tmp_path / "cache") is None
+    assert not (tmp_path / "cache").exists()
+    monkeypatch.setenv(compilation.CACHE_ENV, str(tmp_path / "named"))
+    assert compilation.default_cache_dir() == tmp_path / "named"
+    monkeypatch.delenv(compilation.CACHE_ENV)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert compilation.default_cache_dir() == tmp_path / "xdg" / "mjx_reach" / "jax"
