@@ -6,6 +6,7 @@
     python train.py --resume --logdir runs/state-...  # continue a run exactly where it stopped
     python train.py --pipeline curl --demos 64 --num-envs 64 --buffer-size 100000   # from pixels
     python train.py eval --checkpoint runs/state-... --episodes 1000 --video reach.mp4
+    python train.py export --checkpoint runs/curl-... --out policy.npz   # NumPy-only policy
 
 The host loop below only calls the jitted epoch (collect + update, one `lax.scan`), logs, saves
 Orbax checkpoints and draws the progress bar; everything else is pure JAX in `mjx_reach/`.
@@ -26,7 +27,7 @@ import numpy as np
 import tyro
 from tqdm import tqdm
 
-from mjx_reach import checkpoint, curl, detector, evaluation, logs, sac, sharding, training
+from mjx_reach import checkpoint, curl, detector, evaluation, export, logs, sac, sharding, training
 from mjx_reach.detector_obs import Detector
 from mjx_reach.env import EnvConfig, ReachEnv, VecReachEnv
 from mjx_reach.pipelines import get_pipeline
@@ -135,6 +136,21 @@ class EvalArgs:
     """Replace an existing --video file."""
     seed: int = 1_000_003
     """PRNG seed of the evaluation episodes (different from training's by default)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class ExportArgs:
+    """Write the greedy policy of a saved run to one .npz that `mjx_reach.policy` runs with
+    NumPy alone (docs/REAL_ARM.md)."""
+
+    checkpoint: Path
+    """Run directory (or its checkpoints/ folder)."""
+    out: Path
+    """The policy file to write, e.g. policy.npz."""
+    step: int | None = None
+    """Checkpoint step to export; default the latest."""
+    overwrite: bool = False
+    """Replace an existing --out file."""
 
 
 def build_configs(args: TrainArgs) -> tuple[training.TrainConfig, EnvConfig, sac.SACConfig]:
@@ -458,10 +474,23 @@ def evaluate(args: EvalArgs) -> None:
         print(f"wrote {path}: front | wrist cameras of one episode")
 
 
+def export_policy(args: ExportArgs) -> None:
+    export.check_out(args.out, args.overwrite)
+    ckpt_dir = args.checkpoint
+    if (ckpt_dir / checkpoint.CHECKPOINT_SUBDIR).is_dir():
+        ckpt_dir = ckpt_dir / checkpoint.CHECKPOINT_SUBDIR
+    config = checkpoint.load_config(ckpt_dir, args.step)
+    trainer = trainer_from_json(config, ckpt_dir.parent)
+    path, step = export.export_run(args.out, trainer, ckpt_dir, config, args.step, args.overwrite)
+    print(f"wrote {path}: the {trainer.config.pipeline} policy of {ckpt_dir} (epoch {step})")
+
+
 def main(argv: list[str]) -> int:
     try:
         if argv[:1] == ["eval"]:
             evaluate(tyro.cli(EvalArgs, args=argv[1:], prog="train.py eval"))
+        elif argv[:1] == ["export"]:
+            export_policy(tyro.cli(ExportArgs, args=argv[1:], prog="train.py export"))
         else:
             train(tyro.cli(TrainArgs, args=argv, prog="train.py"))
     except (ValueError, FileExistsError, FloatingPointError, checkpoint.CheckpointError) as e:
