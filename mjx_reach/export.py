@@ -123,7 +123,9 @@ def policy_arrays(
     return meta, arrays
 
 
-def write(path: Path, meta: dict[str, Any], arrays: dict[str, np.ndarray], overwrite=False) -> Path:
+def write(
+    path: Path, meta: dict[str, Any], arrays: dict[str, np.ndarray], overwrite: bool = False
+) -> Path:
     """Write `meta` (as JSON) and `arrays` to `path` as one `.npz`, atomically (a temporary file
     renamed), so an interrupted export never leaves half a policy behind."""
     check_out(path, overwrite)

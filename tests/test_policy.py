@@ -122,6 +122,11 @@ def _export(tmp_path: Path, agent, name: str, det: Detector | None = None) -> Pa
     return export.write(tmp_path / f"{name}.npz", meta, arrays)
 
 
+def _act_state(pi: policy.Policy, obs: dict[str, np.ndarray]) -> np.ndarray:
+    rows = zip(obs["joints"], obs["tip"], obs["target"], strict=True)
+    return np.stack([pi.act(None, q, tip=t, target=g) for q, t, g in rows])
+
+
 def _assert_actions_close(actual: np.ndarray, expected: np.ndarray) -> None:
     assert actual.dtype == np.float32 and actual.shape == expected.shape
     # In action units ([-1, 1] before the scaling to rad/s), as the JAX actor's.
@@ -140,14 +145,15 @@ def test_state_policy_matches_the_jax_actor_and_keeps_joint_ranges(tmp_path, rec
     agent = _agent(obs, get_pipeline("state").make_encoder(), share_encoder=False)
     pi = policy.load(_export(tmp_path, agent, "state"))
 
-    actual = np.stack(
-        [pi.act(None, q, tip=t, target=g) for q, t, g in zip(*obs.values(), strict=True)]
-    )
+    actual = _act_state(pi, obs)
 
     expected = _reference(agent, obs, env)
     _assert_actions_close(actual, expected)
-    assert np.all(expected[-2] <= 0) and np.all(expected[-1] >= 0)  # at the upper / lower ends
     assert np.abs(expected[:-2]).max() > 0.5  # actions are O(1), not the init's ~1e-4
+    # At the upper (lower) ends the actor asks to go further, and the command stops it.
+    raw = np.asarray(_greedy(agent, obs))[-2:]
+    assert (raw[0] > 0).any() and (raw[1] < 0).any()
+    assert np.all(expected[-2] <= 0) and np.all(expected[-1] >= 0)
     with pytest.raises(ValueError, match="tip"):
         pi.act(None, obs["joints"][0])
 
@@ -290,9 +296,7 @@ def test_export_command_writes_the_runs_policy(capsys, tmp_path, saved_run):
     pi = policy.load(out)
     assert pi.meta["source"]["step"] == 1 and pi.meta["run_config"]["train"]["pipeline"] == "state"
     obs = {k: np.asarray(v) for k, v in state.env.obs.items() if k in networks.STATE_KEYS}
-    actual = np.stack([pi.act(None, q, tip=t, target=g) for q, t, g in zip(
-        obs["joints"], obs["tip"], obs["target"], strict=True
-    )])  # fmt: skip
+    actual = _act_state(pi, obs)
     expected = np.asarray(_greedy(state.agent, obs)) * LIMITS  # home pose: far from any range end
     _assert_actions_close(actual, expected)
 
