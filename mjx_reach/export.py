@@ -37,14 +37,14 @@ from mjx_reach import checkpoint, detector, networks, sac, training
 from mjx_reach.detector_obs import DETECT_EVERY, HISTORY, OBS_KEY, Detector
 from mjx_reach.env import ARM_JOINTS, CAMERAS, VELOCITY_LIMITS, EnvConfig, load_model
 from mjx_reach.pipelines import Pipeline
-
-FORMAT = "mjx_reach.policy"
-VERSION = 1
-"""File format version; `mjx_reach.policy.load` refuses any other."""
+from mjx_reach.policy import FORMAT, VERSION  # the reader's: one definition of the format
 
 
 def check_out(path: Path, overwrite: bool = False) -> None:
-    """FileExistsError if `path` exists and `overwrite` is off (checked before any work)."""
+    """FileExistsError if `path` exists and `overwrite` is off, or is a folder (checked before
+    any work)."""
+    if path.is_dir():
+        raise FileExistsError(f"--out {path} is a folder; name the policy file to write")
     if path.exists() and not overwrite:
         raise FileExistsError(f"--out {path} exists; pass --overwrite to replace it")
 

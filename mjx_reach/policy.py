@@ -36,6 +36,7 @@ from numpy.lib.stride_tricks import sliding_window_view
 
 FORMAT = "mjx_reach.policy"
 VERSION = 1
+"""Version of the file layout (`mjx_reach.export`); `load` refuses any other."""
 
 
 def load(path: str | Path) -> Policy:

@@ -313,6 +313,8 @@ def test_export_refuses_an_existing_out_unless_overwrite(capsys, tmp_path, saved
     code, _, err = cli(capsys, "export", "--checkpoint", run, "--out", out, "--overwrite")
     assert code == 0, err
     assert policy.load(out).pipeline == "state"
+    code, _, err = cli(capsys, "export", "--checkpoint", run, "--out", tmp_path, "--overwrite")
+    assert_user_error(code, err, str(tmp_path), "folder")
 
 
 def test_export_refuses_a_missing_checkpoint(capsys, tmp_path):
