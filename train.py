@@ -437,7 +437,10 @@ def evaluate(args: EvalArgs) -> None:
 
     num_envs = min(args.episodes, 1000)
     vec = trainer.make_vec(num_envs)
-    run = jax.jit(evaluation.make_evaluate(vec, keys))
+    # The agent is an argument, not a constant baked into the compiled evaluation.
+    run = jax.jit(
+        lambda agent, key: evaluation.make_evaluate(vec, sac.make_policy(agent, keys))(key)
+    )
     outputs, key = [], jax.random.key(args.seed)
     for _ in range(math.ceil(args.episodes / num_envs)):
         key, sub = jax.random.split(key)
@@ -452,8 +455,9 @@ def evaluate(args: EvalArgs) -> None:
             video_vec = trainer.make_vec(1)
         else:
             video_vec = VecReachEnv(ReachEnv(dataclasses.replace(vec.env.config, render=True)), 1)
-        record = evaluation.make_evaluate(video_vec, keys, record_frames=True)
-        frames = jax.jit(record)(agent, key)["pixels"]
+        policy = sac.make_policy(agent, keys)
+        frames = jax.jit(evaluation.make_evaluate(video_vec, policy, record_frames=True))(key)
+        frames = frames["pixels"]
         path = logs.write_video(np.asarray(frames[:, 0]), args.video)
         print(f"wrote {path}: front | wrist cameras of one episode")
 

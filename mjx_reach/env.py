@@ -11,6 +11,11 @@ velocities, given in [-1, 1] and scaled to the UR3's limits (180 deg/s base/shou
 helper for training: it renders all envs at once (so the Warp backend can be used) and resets
 finished envs on the step after they end ("next-step" auto-reset), so the terminal observation of
 every episode is seen once and no frame is rendered twice.
+
+`ReachEnv` also follows the Brax (`brax.envs.Env`) and MuJoCo Playground (`MjxEnv`) interface: its
+state is Playground's (`data`, `obs`, `reward`, `done`, `metrics`, `info`), the episode's step
+and ball live in `data` (`time`, `mocap_pos`), which is what their auto-resets restore, and
+`EnvConfig(brax=True)` hands the time limit to Brax's `EpisodeWrapper` (`mjx_reach.brax`).
 """
 
 from __future__ import annotations
@@ -37,9 +42,12 @@ CAMERAS = ("front", "wrist")
 VELOCITY_LIMITS = (np.pi, np.pi, np.pi, 2 * np.pi, 2 * np.pi, 2 * np.pi)
 
 
+XML = "assets/ur3_reach.xml"
+
+
 def load_model() -> mujoco.MjModel:
     """The UR3 reach scene of `assets/ur3_reach.xml` as a `mujoco.MjModel`."""
-    xml = resources.files("mjx_reach").joinpath("assets/ur3_reach.xml").read_text()
+    xml = resources.files("mjx_reach").joinpath(XML).read_text()
     return mujoco.MjModel.from_xml_string(xml)
 
 
@@ -73,6 +81,12 @@ class EnvConfig:
     """`jax`: the pure-JAX ray caster; `pallas`: the same caster as one fused Pallas kernel
     (Triton on a GPU, the slow Pallas interpreter elsewhere); `warp`: MJX's Warp batch renderer
     (needs warp-lang)."""
+    brax: bool = False
+    """Brax / Playground conventions: the env never ends an episode at `episode_length` (Brax's
+    `EpisodeWrapper` does, as a truncation), and the frames are `obs["pixels/front"]` and
+    `obs["pixels/wrist"]` (H, W, 3) float32 in [0, 1], one entry per camera as Brax's vision
+    networks read them. Off (the project's trainer): timeouts end episodes here and the frames
+    are `obs["pixels"]` (2, H, W, 3) uint8."""
 
     def __post_init__(self) -> None:
         if self.episode_length < 1:
@@ -101,10 +115,13 @@ class EnvConfig:
 class State:
     """One env (or, with a leading axis, a batch of envs).
 
-    `obs`: joints (6,), target (3,), pixels (2, H, W, 3) uint8 when rendering.
+    Playground's `mjx_env.State` field for field, so Brax's and Playground's wrappers take it.
+    `obs`: joints (6,), tip (3,), target (3,), state (12,: the three concatenated, what Brax's
+    MLPs read) and, when rendering, the frames (`EnvConfig.brax` says in which layout).
     `metrics`: distance (m), success (this step within eps), reached (within eps at any step of
     this episode), nan_resets (physics blow-ups so far, cumulative), bad_actions (non-finite action
-    entries this step). `info`: target_pos (3,), step, truncation (1 at a timeout), reset_step (1
+    entries this step). `info`: target_pos (3,) and step, copies of what `data` holds (the ball's
+    mocap position; `data.time` in control steps), truncation (1 at a timeout), reset_step (1
     when this state starts a new episode, so the transition into it must not be learned from),
     rng (this env's key for its next reset).
     """
@@ -146,10 +163,47 @@ class ReachEnv:
     @property
     def observation_shapes(self) -> dict[str, tuple[int, ...]]:
         """Shape of each `obs` field of one env."""
-        shapes = {"joints": (len(ARM_JOINTS),), "tip": (3,), "target": (3,)}
+        shapes = {"joints": (len(ARM_JOINTS),), "tip": (3,), "target": (3,), "state": (12,)}
         if self.config.render:
-            shapes["pixels"] = (len(CAMERAS), self.config.image_size, self.config.image_size, 3)
+            frame = (self.config.image_size, self.config.image_size, 3)
+            if self.config.brax:
+                shapes.update({f"pixels/{camera}": frame for camera in CAMERAS})
+            else:
+                shapes["pixels"] = (len(CAMERAS), *frame)
         return shapes
+
+    # ---- the Brax / Playground env interface ----------------------------------------------------
+
+    @property
+    def observation_size(self) -> dict[str, tuple[int, ...]]:
+        """Brax's and Playground's name for `observation_shapes`."""
+        return self.observation_shapes
+
+    @property
+    def backend(self) -> str:
+        return "mjx"
+
+    @property
+    def dt(self) -> float:
+        """Control period (s)."""
+        return self._control_dt
+
+    @property
+    def sim_dt(self) -> float:
+        """Physics timestep (s)."""
+        return float(self.mj_model.opt.timestep)
+
+    @property
+    def n_substeps(self) -> int:
+        return self.config.n_substeps
+
+    @property
+    def xml_path(self) -> str:
+        return str(resources.files("mjx_reach").joinpath(XML))
+
+    @property
+    def unwrapped(self) -> ReachEnv:
+        return self
 
     # ---- pure functions of one env -------------------------------------------------------------
 
@@ -210,11 +264,16 @@ class ReachEnv:
         return _select(blew_up, self.restart(state, stepped, blew_up), stepped)
 
     def restart(self, state: State, stepped: State, blew_up: jax.Array) -> State:
-        """A fresh episode from `state`'s reset key, carrying the NaN count (and old frame)."""
+        """A fresh episode from `state`'s reset key, carrying the NaN count (and old frame).
+
+        `info` and `metrics` entries the env does not own (a wrapper's, such as Brax's episode
+        counters) are carried over from `stepped`, so the result has `stepped`'s structure.
+        """
         fresh = self.reset_physics(state.info["rng"])
         nan_resets = stepped.metrics["nan_resets"] + blew_up.astype(jnp.float32)
         return fresh.replace(
-            metrics={**fresh.metrics, "nan_resets": nan_resets},
+            metrics={**stepped.metrics, **fresh.metrics, "nan_resets": nan_resets},
+            info={**stepped.info, **fresh.info},
             obs={**fresh.obs, **_pixels_of(state.obs)},
         )
 
@@ -238,27 +297,37 @@ class ReachEnv:
         # mjx.step leaves poses one substep behind the integrated qpos: bring sites, geoms and
         # cameras up to date so rewards, frames and joint angles describe the same instant.
         data = mjx.camlight(self.mjx_model, mjx.kinematics(self.mjx_model, data))
+        # The step count lives in `data.time`, so an auto-reset that restores `data` restarts it;
+        # snapped to the control grid, so float32 rounding cannot build up over an episode.
+        first = self._step_of(state.data) == 0
+        step = self._step_of(state.data) + 1
+        data = data.replace(time=(step * self._control_dt).astype(data.time.dtype))
 
-        target = state.info["target_pos"]
+        target = self._target_of(data)
         distance = self._distance(data, target)
         success = (distance < cfg.success_radius).astype(jnp.float32)
         if cfg.reward == "continuous":
             reward = jnp.exp(-distance) + 100.0 * success
         else:
             reward = success
-        step = state.info["step"] + 1
-        timeout = (step >= cfg.episode_length).astype(jnp.float32)
+        if cfg.brax:  # Brax's EpisodeWrapper ends the episode at its time limit
+            timeout = jnp.zeros((), jnp.float32)
+        else:
+            timeout = (step >= cfg.episode_length).astype(jnp.float32)
         terminal = success if cfg.terminate_on_success else jnp.zeros_like(success)
         done = jnp.maximum(terminal, timeout)
+        # `reached` starts over with the episode even when only `data` was reset.
+        reached = jnp.where(first, 0.0, state.metrics["reached"])
         metrics = {
             **state.metrics,
             "distance": distance,
             "success": success,
-            "reached": jnp.maximum(state.metrics["reached"], success),
+            "reached": jnp.maximum(reached, success),
             "bad_actions": jnp.sum(~finite).astype(jnp.float32),
         }
         info = {
             **state.info,
+            "target_pos": target,
             "step": step,
             "truncation": timeout * (1.0 - terminal),
             "reset_step": jnp.zeros((), jnp.float32),
@@ -273,20 +342,39 @@ class ReachEnv:
         if self._scene is None:
             return state
         frames = render.render(self._scene, state.data)
-        return state.replace(obs={**state.obs, "pixels": frames.rgb})
+        return state.replace(obs={**state.obs, **self.pixel_obs(frames.rgb)})
+
+    def pixel_obs(self, rgb: jax.Array) -> dict[str, jax.Array]:
+        """Camera frames `rgb` (..., 2, H, W, 3) uint8 as the `obs` entries of `EnvConfig.brax`'s
+        layout: `pixels` as they are, or `pixels/<camera>` (..., H, W, 3) float32 in [0, 1]."""
+        if not self.config.brax:
+            return {"pixels": rgb}
+        return {
+            f"pixels/{camera}": rgb[..., i, :, :, :].astype(jnp.float32) / 255.0
+            for i, camera in enumerate(CAMERAS)
+        }
 
     # ---- helpers ------------------------------------------------------------------------------
 
     def _observe(self, data: mjx.Data, target: jax.Array) -> dict[str, jax.Array]:
+        joints, tip = data.qpos[self._qpos_adr], data.site_xpos[self._tip_site]
         obs = {
-            "joints": data.qpos[self._qpos_adr],
-            "tip": data.site_xpos[self._tip_site],
+            "joints": joints,
+            "tip": tip,
             "target": target,
+            "state": jnp.concatenate([joints, tip, target]),
         }
         if self.config.render:
             size = self.config.image_size
-            obs["pixels"] = jnp.zeros((len(CAMERAS), size, size, 3), jnp.uint8)
+            obs.update(self.pixel_obs(jnp.zeros((len(CAMERAS), size, size, 3), jnp.uint8)))
         return obs
+
+    def _step_of(self, data: mjx.Data) -> jax.Array:
+        """Control steps since the episode's reset, from `data.time`."""
+        return jnp.round(data.time / self._control_dt).astype(jnp.int32)
+
+    def _target_of(self, data: mjx.Data) -> jax.Array:
+        return data.mocap_pos[self._target_mocap]
 
     def _distance(self, data: mjx.Data, target: jax.Array) -> jax.Array:
         return jnp.linalg.norm(data.site_xpos[self._tip_site] - target)
@@ -335,7 +423,8 @@ def make_pose_sampler(
 
 
 def _pixels_of(obs: dict[str, jax.Array]) -> dict[str, jax.Array]:
-    return {"pixels": obs["pixels"]} if "pixels" in obs else {}
+    """The frame entries of `obs`, in either layout."""
+    return {k: v for k, v in obs.items() if k == "pixels" or k.startswith("pixels/")}
 
 
 def _select(pred: jax.Array, on_true: State, on_false: State) -> State:
@@ -408,7 +497,7 @@ class VecReachEnv:
 
         if self.env.config.render_backend != "warp":  # Warp is built for all envs at once
             draw = per_env_shard(draw)
-        return state.replace(obs={**state.obs, "pixels": draw(state.data)})
+        return state.replace(obs={**state.obs, **self.env.pixel_obs(draw(state.data))})
 
 
 def per_env_shard(fn: Callable[[Any], Any]) -> Callable[[Any], Any]:

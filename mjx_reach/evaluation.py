@@ -1,15 +1,23 @@
-"""Greedy-policy evaluation: success rate and final distance over fresh episodes (pure, jitted)."""
+"""Policy evaluation: success rate and final distance over fresh episodes (pure, jitted).
+
+A policy is anything with Brax's signature `(obs, key) -> (action, extras)`: the project's SAC
+(`sac.make_policy`) or a Brax-trained one (`make_policy(params, deterministic=True)` of
+`brax.training.agents.ppo.train`), so both are scored by the same success metric.
+"""
 
 from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 
-from mjx_reach import sac
 from mjx_reach.env import VecEnv
+
+Policy = Callable[[dict[str, jax.Array], jax.Array], tuple[jax.Array, Any]]
+"""`(obs, key) -> (action (num_envs, 6) in [-1, 1], extras)` on a batch of observations."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -20,25 +28,26 @@ class EvalResult:
 
 
 def make_evaluate(
-    vec: VecEnv, obs_keys: tuple[str, ...], record_frames: bool = False
-) -> Callable[[sac.SACState, jax.Array], dict[str, jax.Array]]:
-    """`evaluate(agent, key)`: one episode in each of `vec`'s envs with tanh(mean) actions.
+    vec: VecEnv, policy: Policy, record_frames: bool = False
+) -> Callable[[jax.Array], dict[str, jax.Array]]:
+    """`evaluate(key)`: one episode in each of `vec`'s envs, acting with `policy`.
 
-    `vec` is the batched env (`VecReachEnv`, or the detector pipelines' `DetectorObsEnv`).
-    Returns per env: `reached` (within eps at some step), `final_distance` (m, at the episode's
-    last state) and, with `record_frames` (the env must render), `pixels`
-    (T, num_envs, 2, H, W, 3) of the episode.
+    `vec` is the batched env (`VecReachEnv`, or the detector pipelines' `DetectorObsEnv`);
+    `policy` sees its whole `obs` dict. Returns per env: `reached` (within eps at some step),
+    `final_distance` (m, at the episode's last state) and, with `record_frames` (the env must
+    render, in the project's layout), `pixels` (T, num_envs, 2, H, W, 3) of the episode.
     """
     env, num_envs = vec.env, vec.num_envs
-    if record_frames and not env.config.render:
-        raise ValueError("record_frames needs an env that renders (EnvConfig(render=True))")
+    if record_frames and (not env.config.render or env.config.brax):
+        raise ValueError("record_frames needs an env that renders obs['pixels'] (render=True)")
     length = env.config.episode_length
 
-    def evaluate(agent: sac.SACState, key: jax.Array) -> dict[str, jax.Array]:
-        def step(carry, _):
+    def evaluate(key: jax.Array) -> dict[str, jax.Array]:
+        act_key = jax.random.fold_in(key, 1)
+
+        def step(carry, t):
             state, ended, reached, distance = carry
-            obs = {k: state.obs[k] for k in obs_keys}
-            action = sac.select_action(agent, obs, key, deterministic=True)
+            action, _ = policy(state.obs, jax.random.fold_in(act_key, t))
             nxt = vec.step(state, action)
             # Only the first episode of each env counts; later ones (after a reset) are ignored.
             live = ~ended
@@ -51,7 +60,7 @@ def make_evaluate(
         state = vec.reset(key)
         zeros = jnp.zeros((num_envs,), jnp.float32)
         init = (state, jnp.zeros((num_envs,), bool), zeros, state.metrics["distance"])
-        (_, _, reached, distance), frames = jax.lax.scan(step, init, None, length=length)
+        (_, _, reached, distance), frames = jax.lax.scan(step, init, jnp.arange(length))
         out = {"reached": reached, "final_distance": distance}
         if record_frames:
             out["pixels"] = frames

@@ -17,7 +17,7 @@ mask-weighted mean.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import flax.linen as nn
@@ -406,3 +406,16 @@ def select_action(
         return networks.deterministic_action(mean)
     action, _ = networks.sample_tanh_gaussian(key, mean, log_std)
     return action
+
+
+def make_policy(
+    state: SACState, obs_keys: tuple[str, ...], deterministic: bool = True
+) -> Callable[[Mapping[str, jax.Array], jax.Array], tuple[jax.Array, dict[str, Any]]]:
+    """The actor as a policy of Brax's signature `(obs, key) -> (action, extras)` (what
+    `evaluation.make_evaluate` takes): it reads the `obs_keys` entries of `obs`, no extras."""
+
+    def policy(obs: Mapping[str, jax.Array], key: jax.Array) -> tuple[jax.Array, dict[str, Any]]:
+        action = select_action(state, {k: obs[k] for k in obs_keys}, key, deterministic)
+        return action, {}
+
+    return policy

@@ -366,8 +366,13 @@ def test_curl_checkpoint_restores_and_evaluates(curl_run, tmp_path):
     assert jax.tree.structure(restored) == jax.tree.structure(state)
     assert _trees_equal(restored, state)
 
-    keys = CURL_TRAINER.pipeline.obs_keys
-    evaluate = _jit(evaluation.make_evaluate(CURL_TRAINER.make_vec(2), keys, record_frames=True))
+    keys, vec = CURL_TRAINER.pipeline.obs_keys, CURL_TRAINER.make_vec(2)
+
+    def evaluate(agent, key):
+        policy = sac.make_policy(agent, keys)
+        return evaluation.make_evaluate(vec, policy, record_frames=True)(key)
+
+    evaluate = _jit(evaluate)
     key = jax.random.key(3)
     out, expected = evaluate(restored.agent, key), evaluate(state.agent, key)
     assert out["pixels"].shape == (ENV_CONFIG.episode_length, 2, 2, SIZE, SIZE, 3)

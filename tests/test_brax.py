@@ -1,0 +1,122 @@
+"""Brax's own wrappers and PPO on the reach env (`pip install -e ".[brax]"`; skipped without brax).
+
+One short `ppo.train` (about 1,000 env steps) is shared by the module; its policy is then scored
+by the project's evaluator on the session's `VecReachEnv`.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import NUM_ENVS
+
+pytest.importorskip("brax")
+
+from brax.training.agents.ppo import train as ppo  # noqa: E402
+
+from mjx_reach import brax as mjx_brax  # noqa: E402
+from mjx_reach import evaluation  # noqa: E402
+from mjx_reach.env import EnvConfig, ReachEnv  # noqa: E402
+
+LENGTH = 100  # the wrapper's time limit, the task's episode
+STEPS = 105
+
+
+@pytest.fixture(scope="module")
+def brax_env() -> ReachEnv:
+    return ReachEnv(EnvConfig(brax=True))
+
+
+@pytest.fixture(scope="module")
+def rollout(brax_env):
+    """105 zero-action steps of 2 envs under Brax's wrapping (no step can succeed from the home
+    pose: the tip starts 5 cm above the ball's box), and the reset state."""
+    wrapped = mjx_brax.wrap_for_training(brax_env, episode_length=LENGTH)
+    first = jax.jit(wrapped.reset)(jax.random.split(jax.random.PRNGKey(0), 2))
+
+    @jax.jit
+    def run(state):
+        def body(s, _):
+            s = wrapped.step(s, jnp.zeros((2, brax_env.action_size)))
+            return s, s
+
+        return jax.lax.scan(body, state, None, length=STEPS)[1]
+
+    return first, run(first)
+
+
+def test_timeout_is_a_truncation_and_the_episode_starts_over(rollout):
+    first, states = rollout
+    done = np.asarray(states.done)  # (STEPS, 2)
+    ended = np.zeros_like(done)
+    ended[LENGTH - 1] = 1.0  # the step that reaches the time limit, only
+    np.testing.assert_array_equal(done, ended)
+    np.testing.assert_array_equal(states.info["truncation"], ended)
+    np.testing.assert_array_equal(states.metrics["success"], 0.0)
+    # Brax's counter and the env's own (read from `data.time`) both restart after the reset.
+    t = np.arange(1, STEPS + 1)
+    expected = np.where(t <= LENGTH, t, t - LENGTH)[:, None]
+    np.testing.assert_array_equal(states.info["steps"], np.broadcast_to(expected, done.shape))
+    np.testing.assert_array_equal(states.info["step"][LENGTH:], expected[LENGTH:].repeat(2, 1))
+    # The done state is the replayed first state; the ball is the first episode's.
+    restored = jax.tree.map(lambda x: x[LENGTH - 1], states)
+    np.testing.assert_array_equal(restored.obs["state"], first.obs["state"])
+    np.testing.assert_array_equal(restored.data.time, 0.0)
+    np.testing.assert_array_equal(states.info["target_pos"][-1], first.info["target_pos"])
+
+
+def test_physics_blow_up_restarts_under_brax_wrappers(brax_env, rollout):
+    """The env's NaN restart keeps the wrappers' info and metrics entries (it used to rebuild
+    them from scratch, so any wrapped step failed to trace)."""
+    first, _ = rollout
+    wrapped = mjx_brax.wrap_for_training(brax_env, episode_length=LENGTH)
+    poisoned = first.replace(data=first.data.replace(qvel=first.data.qvel.at[1, 2].set(jnp.nan)))
+    stepped = jax.jit(wrapped.step)(poisoned, jnp.zeros((2, brax_env.action_size)))
+    assert jax.tree.structure(stepped) == jax.tree.structure(first)
+    np.testing.assert_array_equal(stepped.metrics["nan_resets"], (0.0, 1.0))
+    np.testing.assert_array_equal(stepped.info["steps"], (1.0, 1.0))
+    assert np.all(np.isfinite(np.asarray(stepped.data.qvel)))
+
+
+def test_wrapping_needs_the_brax_time_limit(env):
+    with pytest.raises(ValueError, match="brax=True"):
+        mjx_brax.wrap_for_training(env, episode_length=LENGTH)
+
+
+@pytest.fixture(scope="module")
+def trained(brax_env):
+    """Brax PPO for about 1,000 env steps (8 envs, 20-step episodes)."""
+    make_policy, params, metrics = ppo.train(
+        brax_env,
+        num_timesteps=1_000,
+        episode_length=20,
+        num_envs=8,
+        batch_size=8,
+        num_minibatches=2,
+        unroll_length=10,
+        num_updates_per_batch=1,
+        num_evals=2,
+        num_eval_envs=4,
+        normalize_observations=True,
+        wrap_env_fn=mjx_brax.wrap_for_training,
+        seed=0,
+    )
+    return make_policy, params, metrics
+
+
+def test_ppo_train_is_finite(trained):
+    _, params, metrics = trained
+    for leaf in jax.tree.leaves(params):
+        assert np.all(np.isfinite(np.asarray(leaf)))
+    assert np.isfinite(metrics["eval/episode_reward"])
+    assert 0.0 <= metrics["eval/episode_success"] <= 1.0
+
+
+def test_brax_policy_is_scored_by_the_project_evaluator(trained, vec_env):
+    make_policy, params, _ = trained
+    evaluate = jax.jit(evaluation.make_evaluate(vec_env, make_policy(params, deterministic=True)))
+    out = evaluate(jax.random.key(0))
+    assert out["reached"].shape == out["final_distance"].shape == (NUM_ENVS,)
+    assert np.all(np.isin(np.asarray(out["reached"]), (0.0, 1.0)))
+    assert np.all(np.isfinite(np.asarray(out["final_distance"])))
+    assert np.all(np.asarray(out["final_distance"]) > 0.0)
