@@ -13,8 +13,10 @@ Brax's agents take it with Playground's wrapping, which `wrap_for_training` is:
 
 `EnvConfig(brax=True)` lets Brax's `EpisodeWrapper` end episodes at its `episode_length` (a
 truncation, bootstrapped), and the policy reads `obs["state"]` (Brax's default key) or, for
-vision PPO, `obs["pixels/front"]` and `obs["pixels/wrist"]`. `make_policy(params, True)` is a
-policy of `evaluation.make_evaluate`, so the project's evaluator scores it on `VecReachEnv`.
+vision PPO, `obs["pixels/front"]` and `obs["pixels/wrist"]`; Brax's SAC takes flat observations
+only, so it trains `StateObsWrapper(env)`. `make_policy(params, True)` is a policy of
+`evaluation.make_evaluate` (on `obs["state"]` for SAC's), so the project's evaluator scores it
+on `VecReachEnv`.
 
 Importing this module also gives jax the `jax.device_put_replicated` that brax 0.14.2 calls
 (removed in jax 0.10; google/brax#671), as JAX's documented drop-in and only while jax lacks it.
@@ -69,6 +71,24 @@ class AutoResetWrapper(Wrapper):
         data = jax.tree.map(where_done, state.info["first_data"], state.data)
         obs = jax.tree.map(where_done, state.info["first_obs"], state.obs)
         return state.replace(data=data, obs=obs)
+
+
+class StateObsWrapper(Wrapper):
+    """The env with `obs["state"]` (12,) as its whole observation, for Brax's SAC (it takes flat
+    observations only); wrap the env in it before `wrap_for_training`."""
+
+    def reset(self, rng: jax.Array) -> State:
+        state = self.env.reset(rng)
+        return state.replace(obs=state.obs["state"])
+
+    def step(self, state: State, action: jax.Array) -> State:
+        # `ReachEnv.step` rebuilds the observation from `data` (and renders): it needs no old one.
+        state = self.env.step(state.replace(obs={}), action)
+        return state.replace(obs=state.obs["state"])
+
+    @property
+    def observation_size(self) -> int:
+        return self.env.observation_size["state"][0]
 
 
 def wrap_for_training(

@@ -29,25 +29,27 @@ def brax_env() -> ReachEnv:
 
 @pytest.fixture(scope="module")
 def rollout(brax_env):
-    """105 zero-action steps of 2 envs under Brax's wrapping (no step can succeed from the home
-    pose: the tip starts 5 cm above the ball's box), and the reset state."""
+    """The reset state of 3 envs under Brax's wrapping and 105 zero-action steps from it, env 2's
+    physics poisoned (NaN) at the start. No step can succeed: from the home pose the tip is 5 cm
+    above the ball's box."""
     wrapped = mjx_brax.wrap_for_training(brax_env, episode_length=LENGTH)
-    first = jax.jit(wrapped.reset)(jax.random.split(jax.random.PRNGKey(0), 2))
+    first = jax.jit(wrapped.reset)(jax.random.split(jax.random.PRNGKey(0), 3))
+    poisoned = first.replace(data=first.data.replace(qvel=first.data.qvel.at[2, 2].set(jnp.nan)))
 
     @jax.jit
     def run(state):
         def body(s, _):
-            s = wrapped.step(s, jnp.zeros((2, brax_env.action_size)))
+            s = wrapped.step(s, jnp.zeros((3, brax_env.action_size)))
             return s, s
 
         return jax.lax.scan(body, state, None, length=STEPS)[1]
 
-    return first, run(first)
+    return first, run(poisoned)
 
 
 def test_timeout_is_a_truncation_and_the_episode_starts_over(rollout):
     first, states = rollout
-    done = np.asarray(states.done)  # (STEPS, 2)
+    done = np.asarray(states.done)  # (STEPS, 3)
     ended = np.zeros_like(done)
     ended[LENGTH - 1] = 1.0  # the step that reaches the time limit, only
     np.testing.assert_array_equal(done, ended)
@@ -55,27 +57,28 @@ def test_timeout_is_a_truncation_and_the_episode_starts_over(rollout):
     np.testing.assert_array_equal(states.metrics["success"], 0.0)
     # Brax's counter and the env's own (read from `data.time`) both restart after the reset.
     t = np.arange(1, STEPS + 1)
-    expected = np.where(t <= LENGTH, t, t - LENGTH)[:, None]
-    np.testing.assert_array_equal(states.info["steps"], np.broadcast_to(expected, done.shape))
-    np.testing.assert_array_equal(states.info["step"][LENGTH:], expected[LENGTH:].repeat(2, 1))
+    expected = np.broadcast_to(np.where(t <= LENGTH, t, t - LENGTH)[:, None], done.shape)
+    np.testing.assert_array_equal(states.info["steps"], expected)
+    np.testing.assert_array_equal(states.info["step"][LENGTH:, :2], expected[LENGTH:, :2])
     # The done state is the replayed first state; the ball is the first episode's.
     restored = jax.tree.map(lambda x: x[LENGTH - 1], states)
     np.testing.assert_array_equal(restored.obs["state"], first.obs["state"])
     np.testing.assert_array_equal(restored.data.time, 0.0)
-    np.testing.assert_array_equal(states.info["target_pos"][-1], first.info["target_pos"])
+    np.testing.assert_array_equal(states.info["target_pos"][-1, :2], first.info["target_pos"][:2])
 
 
-def test_physics_blow_up_restarts_under_brax_wrappers(brax_env, rollout):
+def test_physics_blow_up_restarts_under_brax_wrappers(rollout):
     """The env's NaN restart keeps the wrappers' info and metrics entries (it used to rebuild
-    them from scratch, so any wrapped step failed to trace)."""
-    first, _ = rollout
-    wrapped = mjx_brax.wrap_for_training(brax_env, episode_length=LENGTH)
-    poisoned = first.replace(data=first.data.replace(qvel=first.data.qvel.at[1, 2].set(jnp.nan)))
-    stepped = jax.jit(wrapped.step)(poisoned, jnp.zeros((2, brax_env.action_size)))
-    assert jax.tree.structure(stepped) == jax.tree.structure(first)
-    np.testing.assert_array_equal(stepped.metrics["nan_resets"], (0.0, 1.0))
-    np.testing.assert_array_equal(stepped.info["steps"], (1.0, 1.0))
-    assert np.all(np.isfinite(np.asarray(stepped.data.qvel)))
+    them from scratch, so no wrapped step could be traced): env 2 starts over at once, counted,
+    and Brax's episode goes on."""
+    _, states = rollout
+    np.testing.assert_array_equal(states.metrics["nan_resets"][:, :2], 0.0)
+    np.testing.assert_array_equal(states.metrics["nan_resets"][:, 2], 1.0)
+    np.testing.assert_array_equal(states.info["reset_step"][0], (0.0, 0.0, 1.0))
+    np.testing.assert_array_equal(states.info["step"][0], (1, 1, 0))
+    for leaf in jax.tree.leaves(states.data):
+        if jnp.issubdtype(leaf.dtype, jnp.floating):
+            assert np.all(np.isfinite(np.asarray(leaf)))
 
 
 def test_wrapping_needs_the_brax_time_limit(env):
@@ -95,8 +98,8 @@ def trained(brax_env):
         num_minibatches=2,
         unroll_length=10,
         num_updates_per_batch=1,
-        num_evals=2,
-        num_eval_envs=4,
+        num_evals=1,
+        run_evals=False,  # the project's evaluator scores the policy below
         normalize_observations=True,
         wrap_env_fn=mjx_brax.wrap_for_training,
         seed=0,
@@ -108,8 +111,8 @@ def test_ppo_train_is_finite(trained):
     _, params, metrics = trained
     for leaf in jax.tree.leaves(params):
         assert np.all(np.isfinite(np.asarray(leaf)))
-    assert np.isfinite(metrics["eval/episode_reward"])
-    assert 0.0 <= metrics["eval/episode_success"] <= 1.0
+    losses = [v for k, v in metrics.items() if k.startswith("training/") and "loss" in k]
+    assert losses and np.all(np.isfinite(losses))
 
 
 def test_brax_policy_is_scored_by_the_project_evaluator(trained, vec_env):

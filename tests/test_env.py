@@ -422,6 +422,48 @@ def test_nan_physics_resets_only_that_env(vec_reset, vec_step, rng):
     assert_finite(after)
 
 
+# ---- the Brax / Playground conventions ---------------------------------------------------------
+
+
+def test_an_auto_reset_of_data_and_obs_restarts_the_episode(vec_reset, vec_step, rng):
+    """Brax's and Playground's auto-resets restore only `data` and `obs`: the step count and the
+    ball live there (`data.time`, `data.mocap_pos`), and `reached` starts over with them."""
+    first = with_targets(vec_reset(jax.random.key(13)), np.tile(UNREACHABLE, (NUM_ENVS, 1)))
+    state = first
+    for _ in range(3):
+        state = vec_step(state, random_actions(rng))
+    np.testing.assert_array_equal(state.info["step"], 3)
+    reached = {**state.metrics, "reached": jnp.ones(NUM_ENVS)}
+    replayed = state.replace(data=first.data, obs=first.obs, metrics=reached)
+    after = vec_step(replayed, random_actions(rng))
+    np.testing.assert_array_equal(after.info["step"], 1)
+    np.testing.assert_array_equal(after.info["target_pos"], np.tile(UNREACHABLE, (NUM_ENVS, 1)))
+    np.testing.assert_array_equal(after.metrics["reached"], 0.0)
+    np.testing.assert_allclose(after.data.time, 0.05, rtol=1e-6)
+
+
+def test_restart_keeps_the_entries_a_wrapper_added(env, vec_reset):
+    """A physics blow-up restart returns the incoming state's structure, wrapper keys included
+    (it used to rebuild `info` and `metrics`, so a wrapped step failed to trace)."""
+    state = jax.tree.map(lambda x: x[0], vec_reset(jax.random.key(14)))
+    state = state.replace(
+        info={**state.info, "steps": jnp.zeros(())}, metrics={**state.metrics, "reward": 0.0}
+    )
+    stepped = jax.eval_shape(env.step, state, jnp.zeros(6))
+    assert jax.tree.structure(stepped) == jax.tree.structure(state)
+
+
+def test_brax_layout_has_one_float_frame_per_camera():
+    env = ReachEnv(EnvConfig(render=True, image_size=8, brax=True))
+    shapes = env.observation_size
+    assert shapes["pixels/front"] == shapes["pixels/wrist"] == (8, 8, 3)
+    assert "pixels" not in shapes and shapes["state"] == (12,)
+    state = jax.eval_shape(env.reset, jax.random.key(0))
+    assert {k: v.shape for k, v in state.obs.items()} == shapes
+    assert state.obs["pixels/front"].dtype == jnp.float32
+    assert (env.backend, env.dt, env.n_substeps, env.unwrapped) == ("mjx", 0.05, 5, env)
+
+
 # ---- limits and recompiles ---------------------------------------------------------------------
 
 
