@@ -1,23 +1,24 @@
-"""Brax's own PPO or SAC on the state task: episodes and wall clock to 95% success (issue 17).
+"""Brax's own PPO, SAC or vision PPO on our task: episodes and wall clock to 95% (issue 17).
 
 Trains `ReachEnv(EnvConfig(brax=True))` (continuous reward, 100-step episodes ending early on
-success, Brax's `EpisodeWrapper` for the time limit) with Brax's agent, hyperparameters as
-MuJoCo Playground 0.2.0's for PandaPickCube (`--algo ppo`: `manipulation_params.py`) or its DM
-Control SAC defaults (`--algo sac`), and prints one JSON line per measurement:
+success, Brax's `EpisodeWrapper` for the time limit) with Brax's agent, with MuJoCo Playground
+0.2.0's hyperparameters where no flag is given (`DEFAULTS`): `ppo` on the state task
+(PandaPickCube's PPO), `sac` on the state task (DM Control's SAC), `vision-ppo` on the two 64x64
+cameras and the joints, what the project's `image` and `curl` pipelines see (CartpoleBalance's
+vision PPO; frames drawn per env by the JAX ray caster under Brax's vmap, where `train.py`
+renders the batch with the Pallas kernel). One JSON line per measurement:
 
-- `ppo`: the training episodes so far and the success rate over the last 1,000 of them (what
-  `train.py` prints as `episode/success_rate`), from Brax's own training-metrics log; the run
-  stops at the first Brax evaluation after that rate reached `--target`.
-- `sac`: Brax's SAC logs no training episodes, so only its evaluation (`--num-eval-envs` fresh
-  episodes) is shown, and the run goes on to `--num-timesteps` (it returns no policy before).
+- `ppo`, `vision-ppo`: the training episodes so far and the success rate over the last 1,000 of
+  them (what `train.py` prints as `episode/success_rate`), from Brax's own training-metrics log;
+  the run stops at the first of Brax's evaluations after that rate reached `--target`.
+- `sac`: Brax's SAC logs no training episodes, so only its evaluations (`--num-eval-envs` fresh
+  episodes) are shown, and the run goes on to `--num-timesteps` (it returns no policy before).
 
 Wall clock counts from just before `train` (compile included). At the end the last policy is
-scored by the project's evaluator (`--eval-episodes` fresh episodes, deterministic).
-`--ours CSV` prints the same figures of a `train.py` run from its `metrics.csv` instead. Run,
-e.g. on one GPU:
+scored by the project's evaluator (`--eval-episodes` fresh first episodes, deterministic).
+`--ours CSV` prints the same figures of a `train.py` run from its `metrics.csv` instead. E.g.:
 
     python bench/brax_baseline.py --algo ppo
-    python bench/brax_baseline.py --algo sac
     python train.py --num-envs 64 --episodes 3000 --updates-per-step 64 --logdir /tmp/ours
     python bench/brax_baseline.py --ours /tmp/ours/metrics.csv
 """
@@ -35,9 +36,11 @@ import jax
 import numpy as np
 from brax.training import logger as brax_logger
 from brax.training.agents.ppo import networks as ppo_networks
+from brax.training.agents.ppo import networks_vision as ppo_networks_vision
 from brax.training.agents.ppo import train as ppo
 from brax.training.agents.sac import networks as sac_networks
 from brax.training.agents.sac import train as sac
+from flax import linen
 
 from mjx_reach import brax as mjx_brax
 from mjx_reach import evaluation
@@ -91,21 +94,28 @@ def patch_logger(tally: Tally) -> None:
     brax_logger.EpisodeMetricsLogger = Logger
 
 
-def score(make_policy, params, flat: bool, episodes: int, seed: int) -> evaluation.EvalResult:
-    """The policy on `episodes` fresh episodes of the project's `VecReachEnv`."""
+def env_config(algo: str) -> EnvConfig:
+    """The task each agent trains on: the state task, or the two 64x64 cameras (`image`'s)."""
+    if algo == "vision-ppo":
+        return EnvConfig(brax=True, render=True)
+    return EnvConfig(brax=True)
+
+
+def score(make_policy, params, args: argparse.Namespace, config: EnvConfig):
+    """The policy on `--eval-episodes` fresh first episodes of the project's `VecReachEnv`."""
     policy = make_policy(params, deterministic=True)
-    if flat:  # Brax's SAC reads `obs["state"]` as its whole observation
+    if args.algo == "sac":  # Brax's SAC reads `obs["state"]` as its whole observation
 
         def policy(obs, key, inner=policy):
             return inner(obs["state"], key)
 
-    vec = VecReachEnv(ReachEnv(EnvConfig()), episodes)
-    out = jax.jit(evaluation.make_evaluate(vec, policy))(jax.random.key(seed))
-    return evaluation.summarise([jax.device_get(out)], episodes)
+    vec = VecReachEnv(ReachEnv(config), args.eval_episodes)
+    out = jax.jit(evaluation.make_evaluate(vec, policy))(jax.random.key(args.seed))
+    return evaluation.summarise([jax.device_get(out)], args.eval_episodes)
 
 
 def run_brax(args: argparse.Namespace) -> None:
-    env = ReachEnv(EnvConfig(brax=True))
+    env = ReachEnv(env_config(args.algo))
     start = time.perf_counter()
     tally = Tally(args.target, start)
     latest = {}
@@ -127,7 +137,7 @@ def run_brax(args: argparse.Namespace) -> None:
                 event="train",
                 env_steps=step,
                 episodes=tally.episodes,
-                success=float(np.mean(tally.recent)),
+                success=float(np.mean(tally.recent)) if tally.recent else None,
                 wall_s=wall,
             )
 
@@ -137,46 +147,73 @@ def run_brax(args: argparse.Namespace) -> None:
         num_envs=args.num_envs,
         num_evals=args.num_evals,
         num_eval_envs=args.num_eval_envs,
-        normalize_observations=True,
+        batch_size=args.batch_size,
+        reward_scaling=args.reward_scaling,
+        learning_rate=1e-3,
         seed=args.seed,
         progress_fn=progress,
+        wrap_env_fn=mjx_brax.wrap_for_training,
+    )
+    ppo_common = dict(
+        policy_params_fn=keep,
+        log_training_metrics=True,
+        num_minibatches=args.num_minibatches,
+        num_updates_per_batch=8,
+        entropy_cost=2e-2,
+        num_resets_per_eval=args.num_resets_per_eval,
+        **common,
     )
     try:
         if args.algo == "ppo":
             patch_logger(tally)
             ppo.train(
                 env,
-                wrap_env_fn=mjx_brax.wrap_for_training,
                 network_factory=functools.partial(
                     ppo_networks.make_ppo_networks,
                     policy_hidden_layer_sizes=(32,) * 4,
                     value_hidden_layer_sizes=(256,) * 5,
                 ),
-                policy_params_fn=keep,
-                batch_size=args.batch_size,
-                num_minibatches=args.num_minibatches,
                 unroll_length=10,
-                num_updates_per_batch=8,
-                learning_rate=1e-3,
-                entropy_cost=2e-2,
                 discounting=0.97,
-                reward_scaling=args.reward_scaling,
-                log_training_metrics=True,
-                num_resets_per_eval=args.num_resets_per_eval,
-                **common,
+                normalize_observations=True,
+                **ppo_common,
+            )
+        elif args.algo == "vision-ppo":
+            patch_logger(tally)
+            ppo.train(
+                env,
+                network_factory=functools.partial(
+                    ppo_networks_vision.make_ppo_networks_vision,
+                    policy_hidden_layer_sizes=(128, 64),
+                    value_hidden_layer_sizes=(128, 64),
+                    cnn_output_channels=(16, 32),
+                    cnn_kernel_size=(5, 3),
+                    cnn_stride=(2, 2),
+                    cnn_activation=linen.elu,
+                    cnn_max_pool=True,
+                    cnn_global_pool="none",
+                    cnn_kernel_init_fn=jax.nn.initializers.orthogonal,
+                    cnn_kernel_init_kwargs={"scale": 2**0.5},
+                    # What the project's `image` pipeline sees: the cameras and the joints.
+                    policy_obs_key="joints",
+                    value_obs_key="joints",
+                ),
+                unroll_length=20,
+                discounting=0.99,
+                normalize_observations=False,
+                max_grad_norm=1.0,
+                clipping_epsilon=0.3,
+                **ppo_common,
             )
         else:
             make_policy, params, _ = sac.train(
                 mjx_brax.StateObsWrapper(env),
-                wrap_env_fn=mjx_brax.wrap_for_training,
                 network_factory=functools.partial(
                     sac_networks.make_sac_networks, q_network_layer_norm=True
                 ),
-                batch_size=args.batch_size,
                 grad_updates_per_step=args.sac_updates_per_step,
-                learning_rate=1e-3,
                 discounting=0.99,
-                reward_scaling=args.reward_scaling,
+                normalize_observations=True,
                 min_replay_size=args.min_replay_size,
                 max_replay_size=4 * 2**20,
                 **common,
@@ -185,8 +222,7 @@ def run_brax(args: argparse.Namespace) -> None:
     except Stop:
         pass
     total = time.perf_counter() - start
-    flat = args.algo == "sac"
-    result = score(latest["make_policy"], latest["params"], flat, args.eval_episodes, args.seed)
+    result = score(latest["make_policy"], latest["params"], args, env.config)
     episodes, steps, wall = tally.reached or (None, None, None)
     emit(
         event="done",
@@ -196,7 +232,7 @@ def run_brax(args: argparse.Namespace) -> None:
         episodes_to_target=episodes,
         env_steps_to_target=steps,
         wall_s_to_target=wall,
-        training_episodes=tally.episodes if args.algo == "ppo" else None,
+        training_episodes=tally.episodes if args.algo != "sac" else None,
         wall_s_total=total,
         last_policy_env_steps=latest["step"],
         project_eval_success=result.success_rate,
@@ -225,22 +261,47 @@ def report_ours(path: str, target: float) -> None:
     )
 
 
+# Playground 0.2.0's settings where a flag is not given: PandaPickCube's PPO, DM Control's SAC,
+# CartpoleBalance's vision PPO (the only vision config it ships).
+DEFAULTS = {
+    "ppo": dict(
+        num_timesteps=20_000_000,
+        num_envs=2048,
+        batch_size=512,
+        num_minibatches=32,
+        num_evals=40,
+        num_eval_envs=128,
+        num_resets_per_eval=10,
+    ),
+    "sac": dict(
+        num_timesteps=2_000_000, num_envs=128, batch_size=512, num_evals=20, num_eval_envs=128
+    ),
+    "vision-ppo": dict(
+        num_timesteps=5_000_000,
+        num_envs=1024,
+        batch_size=256,
+        num_minibatches=8,
+        num_evals=20,
+        num_eval_envs=32,
+        num_resets_per_eval=0,
+    ),
+}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--algo", choices=("ppo", "sac"), default="ppo")
+    parser.add_argument("--algo", choices=tuple(DEFAULTS), default="ppo")
     parser.add_argument("--target", type=float, default=0.95)
-    parser.add_argument("--num-timesteps", type=int, default=None, help="20M (ppo), 2M (sac)")
-    parser.add_argument("--num-envs", type=int, default=None, help="2048 (ppo), 128 (sac)")
-    parser.add_argument("--batch-size", type=int, default=512)
-    parser.add_argument("--num-minibatches", type=int, default=32, help="ppo")
+    parser.add_argument("--num-timesteps", type=int)
+    parser.add_argument("--num-envs", type=int)
+    parser.add_argument("--batch-size", type=int)
+    parser.add_argument("--num-minibatches", type=int, help="ppo, vision-ppo")
+    parser.add_argument("--num-evals", type=int)
+    parser.add_argument("--num-eval-envs", type=int)
+    parser.add_argument("--num-resets-per-eval", type=int, help="ppo: new balls (docs/BRAX.md)")
     parser.add_argument("--min-replay-size", type=int, default=8_192, help="sac")
-    parser.add_argument("--num-evals", type=int, default=40)
-    parser.add_argument("--num-eval-envs", type=int, default=128)
-    parser.add_argument("--reward-scaling", type=float, default=1.0)
-    parser.add_argument(
-        "--num-resets-per-eval", type=int, default=10, help="ppo: new balls (docs/BRAX.md)"
-    )
     parser.add_argument("--sac-updates-per-step", type=int, default=8)
+    parser.add_argument("--reward-scaling", type=float, default=1.0)
     parser.add_argument("--eval-episodes", type=int, default=1_000, help="project evaluator")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--ours", metavar="CSV", help="report a train.py run's metrics.csv")
@@ -248,11 +309,9 @@ def main() -> None:
     if args.ours:
         report_ours(args.ours, args.target)
         return
-    ppo_run = args.algo == "ppo"
-    if args.num_timesteps is None:
-        args.num_timesteps = 20_000_000 if ppo_run else 2_000_000
-    if args.num_envs is None:
-        args.num_envs = 2048 if ppo_run else 128
+    for name, value in DEFAULTS[args.algo].items():
+        if getattr(args, name) is None:
+            setattr(args, name, value)
     run_brax(args)
 
 

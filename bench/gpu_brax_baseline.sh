@@ -1,0 +1,43 @@
+#!/usr/bin/env bash
+# The peer baseline of issue 17 on one GPU, one device call per task (each under 10 minutes):
+#   bash bench/gpu_brax_baseline.sh state    # Brax PPO, then our SAC (train.py), then Brax SAC
+#   bash bench/gpu_brax_baseline.sh pixels   # Brax vision PPO, then our curl (train.py)
+# Runs one after another, never sharing the GPU, so the wall clocks compare. Needs the project's
+# wheels in .whl/ (bench/gpu_setup.sh) plus brax's pure-Python ones: brax, jaxopt, ml-collections.
+# Each run leaves its JSON lines (bench/brax_baseline.py) or its CSV and log tail in $OUT.
+source bench/gpu_setup.sh
+
+brax_run() {  # name, time limit (s), brax_baseline.py flags
+  local name=$1 limit=$2
+  shift 2
+  timeout "$limit" python3 bench/brax_baseline.py "$@" > "/tmp/r/$name.log" 2>&1
+  grep '^{' "/tmp/r/$name.log" > "$OUT/$name.jsonl"
+  keep_log "$name" 12
+}
+
+ours_run() {  # name, time limit (s), train.py flags
+  local name=$1 limit=$2
+  shift 2
+  timeout "$limit" python3 train.py "$@" --checkpoint-every 0 --logdir "/tmp/r/$name" \
+    > "/tmp/r/$name.log" 2>&1
+  cp "/tmp/r/$name/metrics.csv" "$OUT/$name.csv"
+  python3 bench/brax_baseline.py --ours "/tmp/r/$name/metrics.csv" >> "$OUT/$name.jsonl"
+  keep_log "$name" 5
+}
+
+case "${1:-state}" in
+  state)
+    brax_run brax_ppo 260 --algo ppo
+    ours_run ours_state 110 --num-envs 64 --episodes 3000 --updates-per-step 64
+    brax_run brax_sac 170 --algo sac
+    ;;
+  pixels)
+    brax_run brax_vision_ppo 320 --algo vision-ppo
+    ours_run ours_curl 230 --pipeline curl --num-envs 64 --demos 256 --demo-mode separate \
+      --episodes 3000
+    ;;
+  *)
+    echo "usage: bash bench/gpu_brax_baseline.sh state|pixels" >&2
+    exit 2
+    ;;
+esac
