@@ -215,7 +215,7 @@ def run_brax(args: argparse.Namespace) -> None:
                 discounting=0.99,
                 normalize_observations=True,
                 min_replay_size=args.min_replay_size,
-                max_replay_size=4 * 2**20,
+                max_replay_size=min(4 * 2**20, args.num_timesteps),
                 **common,
             )
             latest.update(step=args.num_timesteps, make_policy=make_policy, params=params)

@@ -4,6 +4,8 @@ One short `ppo.train` (about 1,000 env steps) is shared by the module; its polic
 by the project's evaluator on the session's `VecReachEnv`.
 """
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -20,6 +22,7 @@ from mjx_reach.env import EnvConfig, ReachEnv  # noqa: E402
 
 LENGTH = 100  # the wrapper's time limit, the task's episode
 STEPS = 105
+FAST_COMPILE = {"xla_backend_optimization_level": 0}  # as the other CPU tests: quicker compiles
 
 
 @pytest.fixture(scope="module")
@@ -33,10 +36,11 @@ def rollout(brax_env):
     physics poisoned (NaN) at the start. No step can succeed: from the home pose the tip is 5 cm
     above the ball's box."""
     wrapped = mjx_brax.wrap_for_training(brax_env, episode_length=LENGTH)
-    first = jax.jit(wrapped.reset)(jax.random.split(jax.random.PRNGKey(0), 3))
+    reset = jax.jit(wrapped.reset, compiler_options=FAST_COMPILE)
+    first = reset(jax.random.split(jax.random.PRNGKey(0), 3))
     poisoned = first.replace(data=first.data.replace(qvel=first.data.qvel.at[2, 2].set(jnp.nan)))
 
-    @jax.jit
+    @functools.partial(jax.jit, compiler_options=FAST_COMPILE)
     def run(state):
         def body(s, _):
             s = wrapped.step(s, jnp.zeros((3, brax_env.action_size)))
@@ -117,7 +121,8 @@ def test_ppo_train_is_finite(trained):
 
 def test_brax_policy_is_scored_by_the_project_evaluator(trained, vec_env):
     make_policy, params, _ = trained
-    evaluate = jax.jit(evaluation.make_evaluate(vec_env, make_policy(params, deterministic=True)))
+    policy = make_policy(params, deterministic=True)
+    evaluate = jax.jit(evaluation.make_evaluate(vec_env, policy), compiler_options=FAST_COMPILE)
     out = evaluate(jax.random.key(0))
     assert out["reached"].shape == out["final_distance"].shape == (NUM_ENVS,)
     assert np.all(np.isin(np.asarray(out["reached"]), (0.0, 1.0)))
