@@ -299,7 +299,6 @@ class ReachEnv:
         data = mjx.camlight(self.mjx_model, mjx.kinematics(self.mjx_model, data))
         # The step count lives in `data.time`, so an auto-reset that restores `data` restarts it;
         # snapped to the control grid, so float32 rounding cannot build up over an episode.
-        first = self._step_of(state.data) == 0
         step = self._step_of(state.data) + 1
         data = data.replace(time=(step * self._control_dt).astype(data.time.dtype))
 
@@ -317,7 +316,7 @@ class ReachEnv:
         terminal = success if cfg.terminate_on_success else jnp.zeros_like(success)
         done = jnp.maximum(terminal, timeout)
         # `reached` starts over with the episode even when only `data` was reset.
-        reached = jnp.where(first, 0.0, state.metrics["reached"])
+        reached = jnp.where(step == 1, 0.0, state.metrics["reached"])
         metrics = {
             **state.metrics,
             "distance": distance,
