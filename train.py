@@ -26,8 +26,10 @@ import numpy as np
 import tyro
 from tqdm import tqdm
 
-from mjx_reach import checkpoint, curl, detector, evaluation, logs, sac, sharding, training
-from mjx_reach.detector_obs import Detector
+from mjx_reach import checkpoint, curl, evaluation, logs, sac, sharding, training
+from mjx_reach.detector.model import Detector
+from mjx_reach.detector.saved import load_detector as load_saved_detector
+from mjx_reach.detector.saved import save_detector
 from mjx_reach.env import EnvConfig, ReachEnv, VecReachEnv
 from mjx_reach.pipelines import get_pipeline
 
@@ -233,13 +235,7 @@ def trainer_from_json(config: dict[str, Any], run_dir: Path) -> training.Trainer
             "written by another version of mjx_reach; evaluate it with that version"
         )
 
-    def build(cls: type, values: dict[str, Any]) -> Any:
-        fields = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(values) - fields
-        if unknown:
-            raise checkpoint.CheckpointError(f"unknown {cls.__name__} fields {sorted(unknown)}")
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
-
+    build = checkpoint.config_from_json
     train_config = build(training.TrainConfig, config["train"])
     return training.Trainer(
         config=train_config,
@@ -261,8 +257,7 @@ def load_detector(config: training.TrainConfig, base: Path = Path()) -> Detector
     (CheckpointError if unusable)."""
     if get_pipeline(config.pipeline).detector_mode is None:
         return None
-    det_config, params = detector.load_detector(base / config.detector)
-    return Detector(det_config, params)
+    return load_saved_detector(base / config.detector)
 
 
 def keep_detector_copy(trainer: training.Trainer, logdir: Path) -> training.Trainer:
@@ -270,7 +265,7 @@ def keep_detector_copy(trainer: training.Trainer, logdir: Path) -> training.Trai
     if trainer.detector is None:
         return trainer
     det, source = trainer.detector, trainer.config.detector
-    detector.save_detector(logdir / RUN_DETECTOR, det.config, det.params, copied_from=source)
+    save_detector(logdir / RUN_DETECTOR, det, copied_from=source)
     config = dataclasses.replace(trainer.config, detector=RUN_DETECTOR)
     return dataclasses.replace(trainer, config=config)
 

@@ -13,7 +13,10 @@ import time
 
 import jax
 
-from mjx_reach import detector as D
+from mjx_reach.detector.config import DetectorConfig, ModelConfig
+from mjx_reach.detector.data import make_dataset_batch
+from mjx_reach.detector.fit import init_train_state, make_train_chunk
+from mjx_reach.detector.model import init_params, make_detect
 
 
 def _time(fn, iters: int) -> float:
@@ -31,20 +34,20 @@ def main() -> None:
     parser.add_argument("--iters", type=int, default=10)
     parser.add_argument("--train-steps-per-call", type=int, default=10)
     args = parser.parse_args()
-    cfg = D.DetectorConfig(width_mult=args.width_mult)
+    cfg = DetectorConfig(model=ModelConfig(width_mult=args.width_mult))
     n, key = args.batch_size, jax.random.key(0)
 
-    gen = jax.jit(D.make_dataset_batch, static_argnums=(1, 2))
+    gen = jax.jit(make_dataset_batch, static_argnums=(1, 2))
     t_gen = _time(lambda i: gen(jax.random.fold_in(key, i), n, cfg), args.iters)
 
     batch = gen(key, n, cfg)
-    params = D.init_params(cfg, key)
-    detect = D.make_detect(cfg)
+    params = init_params(cfg.model, key)
+    detect = make_detect(cfg.model, cfg.inference)
     t_det = _time(lambda i: detect(params, batch.images), args.iters)
 
     k = args.train_steps_per_call
-    chunk = D.make_train_chunk(cfg, n, k)
-    holder = {"state": D.init_train_state(cfg, key)}
+    chunk = make_train_chunk(cfg, n, k)
+    holder = {"state": init_train_state(cfg, key)}
 
     def train(i):
         holder["state"], metrics = chunk(holder["state"], jax.random.fold_in(key, i))

@@ -33,11 +33,13 @@ Notes on Orbax 0.12.8 that this module relies on or guards against:
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
 import os
 import shutil
+import typing
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, TypeVar
@@ -182,6 +184,32 @@ class CheckpointSaver:
 
     def __exit__(self, *exc_info: object) -> None:
         self.close()
+
+
+def config_from_json(cls: type[T], values: Mapping[str, Any]) -> T:
+    """The frozen dataclass `cls` of its saved JSON dict `values`: lists back to tuples, nested
+    dataclass fields read the same way, missing fields at their defaults (what runs saved
+    before a field existed used).
+
+    Raises:
+        CheckpointError: `values` names fields `cls` does not have (saved by another version).
+    """
+    fields = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(values) - fields
+    if unknown:
+        raise CheckpointError(f"unknown {cls.__name__} fields {sorted(unknown)}")
+    hints = typing.get_type_hints(cls)
+
+    def read(name: str, value: Any) -> Any:
+        if dataclasses.is_dataclass(hints[name]) and isinstance(value, Mapping):
+            return config_from_json(hints[name], value)
+        return _tuples(value)
+
+    return cls(**{k: read(k, v) for k, v in values.items()})
+
+
+def _tuples(x: Any) -> Any:
+    return tuple(_tuples(v) for v in x) if isinstance(x, list | tuple) else x
 
 
 def latest_step(directory: PathLike) -> int | None:

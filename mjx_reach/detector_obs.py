@@ -1,7 +1,8 @@
 """The detector pipelines' observations (paper: first and second pipelines), as an env wrapper.
 
-`DetectorObsEnv` wraps a rendering `VecReachEnv` and runs the frozen MobileNet-SSD-lite detector
-(`detector.py`) on the front camera inside the same jitted step, adding one observation entry:
+`DetectorObsEnv` wraps a rendering `VecReachEnv` and runs the frozen MobileNet-SSD-lite
+detector (`mjx_reach.detector`) on the front camera inside the same jitted step, adding one
+observation entry:
 
 - `boxes` (mode "boxes", 5 values): every `DETECT_EVERY` control steps of an episode (from its
   first state on), when both the head and the ball are found, the distance between their box
@@ -19,14 +20,14 @@ of the compiled step.
 
 from __future__ import annotations
 
-import dataclasses
-from typing import Any, Literal
+from typing import Literal
 
 import jax
 import jax.numpy as jnp
 
-from mjx_reach import detector
-from mjx_reach.env import CAMERAS, ReachEnv, State, VecReachEnv
+from mjx_reach.detector.boxes import corners_to_center
+from mjx_reach.detector.model import Detector, make_detect
+from mjx_reach.env import CAMERAS, DETECTOR_CAMERA, ReachEnv, State, VecReachEnv
 
 DETECT_EVERY = 5
 """Control steps between two detections of the boxes pipeline (the paper's 5)."""
@@ -35,16 +36,8 @@ HISTORY = 5
 OBS_KEY = {"boxes": "boxes", "pixel": "ball_px"}
 """Observation entry each mode adds."""
 HEAD, BALL = 0, 1
-"""Class slots of `detector.Detections` (classes 1 and 2)."""
-_FRONT = CAMERAS.index(detector.CAMERA)
-
-
-@dataclasses.dataclass(frozen=True)
-class Detector:
-    """A trained detector: its config and frozen parameters (`detector.load_detector`)."""
-
-    config: detector.DetectorConfig
-    params: Any = dataclasses.field(compare=False, repr=False)
+"""Class slots of `model.Detections` (classes 1 and 2)."""
+_FRONT = CAMERAS.index(DETECTOR_CAMERA)
 
 
 def push_distances(
@@ -81,16 +74,16 @@ class DetectorObsEnv:
             raise ValueError(f"mode must be 'boxes' or 'pixel', got {mode!r}")
         if not vec.env.config.render:
             raise ValueError("the detector pipelines need a rendering env (EnvConfig(render=True))")
-        if trained.config.image_size != vec.env.config.image_size:
+        if trained.model.image_size != vec.env.config.image_size:
             raise ValueError(
-                f"the detector was trained on {trained.config.image_size}px frames, the env "
+                f"the detector was trained on {trained.model.image_size}px frames, the env "
                 f"renders {vec.env.config.image_size}px; train one for this size"
             )
         self.vec = vec
         self.mode = mode
         self.key = OBS_KEY[mode]
         self._params = trained.params
-        self._detect = detector.make_detect(trained.config)
+        self._detect = make_detect(trained.model, trained.inference)
 
     @property
     def env(self) -> ReachEnv:
@@ -128,7 +121,7 @@ class DetectorObsEnv:
 
     def _measure(self, frames: jax.Array) -> tuple[jax.Array, jax.Array]:
         det = self._detect(self._params, frames)
-        centres = detector.corners_to_center(det.best_box)[..., :2]  # (E, 2, 2) in [0, 1]
+        centres = corners_to_center(det.best_box)[..., :2]  # (E, 2, 2) in [0, 1]
         if self.mode == "boxes":
             found = det.found[:, HEAD] & det.found[:, BALL]
             value = jnp.linalg.norm(centres[:, HEAD] - centres[:, BALL], axis=-1)

@@ -33,6 +33,8 @@ ENV_AXIS = "envs"
 """Mesh axis the envs are split over in a multi-device run (`sharding.py`)."""
 ARM_JOINTS = ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3")
 CAMERAS = ("front", "wrist")
+DETECTOR_CAMERA = "front"
+"""The camera the detector reads (and whose ray the `pixel` pipeline's demos sweep)."""
 # Joint velocity limits of the UR3 (rad/s): 180 deg/s for the big joints, 360 deg/s for wrists.
 VELOCITY_LIMITS = (np.pi, np.pi, np.pi, 2 * np.pi, 2 * np.pi, 2 * np.pi)
 

@@ -40,8 +40,15 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
-from mjx_reach.detector import CAMERA  # the `ray` expert sweeps the detector camera's ray
-from mjx_reach.env import ARM_JOINTS, VELOCITY_LIMITS, ReachEnv, State, VecEnv, VecReachEnv
+from mjx_reach.env import (
+    ARM_JOINTS,
+    DETECTOR_CAMERA,
+    VELOCITY_LIMITS,
+    ReachEnv,
+    State,
+    VecEnv,
+    VecReachEnv,
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -114,7 +121,7 @@ class Trajectory:
     distance: jax.Array
 
 
-def camera_position(env: ReachEnv, camera: str = CAMERA) -> np.ndarray:
+def camera_position(env: ReachEnv, camera: str = DETECTOR_CAMERA) -> np.ndarray:
     """World position (3,) of a camera fixed to the world (the front camera), from MuJoCo."""
     m = env.mj_model
     if m.cam_bodyid[m.camera(camera).id] != 0:

@@ -31,8 +31,8 @@ the ball's xyz (3), the paper's "ball's and agent's coordinates"."""
 def default_init(scale: float = 2.0) -> nn.initializers.Initializer:
     """Truncated normal with variance `scale / fan_in` (He at 2, for ReLU layers).
 
-    Orthogonal init (jaxrl) is the other common choice; its QR decompositions made the jitted
-    SAC `init` compile about 2x slower on a busy 2-core CPU (8.2 s vs 3.8 s, 32x32 nets, once).
+    Orthogonal init (jaxrl) is the other common choice; its QR decompositions make the jitted
+    SAC `init` compile slower (docs/PERFORMANCE.md, "Network initialisers").
     """
     return nn.initializers.variance_scaling(scale, "fan_in", "truncated_normal")
 

@@ -25,8 +25,9 @@ import jax.numpy as jnp
 from flax import struct
 
 from mjx_reach import curl, expert, replay, sac
-from mjx_reach.detector import TRAIN_HINT
-from mjx_reach.detector_obs import Detector, DetectorObsEnv
+from mjx_reach.detector.model import Detector
+from mjx_reach.detector.saved import TRAIN_HINT
+from mjx_reach.detector_obs import DetectorObsEnv
 from mjx_reach.env import EnvConfig, ReachEnv, State, VecReachEnv
 from mjx_reach.pipelines import Pipeline, get_pipeline
 
@@ -157,7 +158,7 @@ class Trainer:
         if self.pipeline.detector_mode and self.detector is None:
             raise ValueError(
                 f"the {self.config.pipeline} pipeline needs its detector: load it from "
-                f"{self.config.detector} with `detector.load_detector`"
+                f"{self.config.detector} with `detector.saved.load_detector`"
             )
 
     @property

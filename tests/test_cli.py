@@ -17,7 +17,9 @@ from pathlib import Path
 import jax
 import pytest
 
-from mjx_reach import detector
+from mjx_reach.detector.config import ModelConfig
+from mjx_reach.detector.model import Detector, init_params
+from mjx_reach.detector.saved import save_detector
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -296,9 +298,9 @@ def test_eval_reports_success_and_writes_a_video(capsys, tiny_run, tmp_path):
 def test_detector_run_is_evaluated_with_its_own_copy_of_the_detector(capsys, tmp_path):
     """A pixel run saves its detector in the run directory: eval works after the original
     detector folder is gone (or retrained), with the detector the run was trained with."""
-    cfg = detector.DetectorConfig(width_mult=0.25)
+    cfg = ModelConfig(width_mult=0.25)
     original = tmp_path / "det"
-    detector.save_detector(original, cfg, detector.init_params(cfg, jax.random.key(0)))
+    save_detector(original, Detector(cfg, init_params(cfg, jax.random.key(0))))
     run = tmp_path / "pixel_run"
     pixel = ["--pipeline", "pixel", "--detector", original, "--logdir", run]
     code, _, err = cli(capsys, *TINY, "--episodes", "1", "--checkpoint-every", "0", *pixel)

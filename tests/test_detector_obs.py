@@ -14,21 +14,23 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_reach import detector, detector_obs, sac, training
-from mjx_reach.detector_obs import DETECT_EVERY, HISTORY, Detector, DetectorObsEnv
+from mjx_reach import detector_obs, sac, training
+from mjx_reach.detector.config import ModelConfig
+from mjx_reach.detector.model import Detections, Detector, init_params
+from mjx_reach.detector_obs import DETECT_EVERY, HISTORY, DetectorObsEnv
 from mjx_reach.env import EnvConfig, ReachEnv, VecReachEnv
 
 FAST_COMPILE = {"xla_backend_optimization_level": 0}
 SIZE = 32
 NUM_ENVS = 2
-DET_CONFIG = detector.DetectorConfig(image_size=SIZE, width_mult=0.25)
+DET_CONFIG = ModelConfig(image_size=SIZE, width_mult=0.25)
 ENV_CONFIG = EnvConfig(image_size=SIZE, episode_length=12, render=True)
 
 
 @pytest.fixture(scope="module")
 def untrained() -> Detector:
     """Fresh detector weights: every box scores ~0.005 for head and ball, so nothing is found."""
-    return Detector(DET_CONFIG, detector.init_params(DET_CONFIG, jax.random.key(0)))
+    return Detector(DET_CONFIG, init_params(DET_CONFIG, jax.random.key(0)))
 
 
 def test_push_distances_skips_misses_and_restarts_episodes():
@@ -54,7 +56,7 @@ class FakeDetect:
         ball = jnp.full((e, 4), 0.4).at[:, 2:].set(0.5)
         best = jnp.stack([head, ball], axis=1)  # (E, 2, 4)
         found = jnp.broadcast_to((jnp.arange(e) == 0)[:, None], (e, 2))
-        return detector.Detections(
+        return Detections(
             boxes=best[:, :, None],
             scores=found[:, :, None].astype(jnp.float32),
             valid=found[:, :, None],
