@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from mjx_reach import render, render_pallas
+from mjx_reach import render_pallas, renderers
 from mjx_reach.env import CAMERAS, make_pose_sampler
 
 BALL_LOW, BALL_HIGH = (0.15, -0.25, 0.05), (0.4, 0.25, 0.35)
@@ -79,7 +79,7 @@ def time_renderer(fn, out_of, template, poses, steps: int, repeats: int):
 
 def check_pallas(m, size, template, renderers) -> list[str]:
     """Pallas frames against the JAX caster's on this device, one line per renderer."""
-    ref = jax.device_get(jax.jit(render.make_batch_renderer(m, size, size, 1))(template))
+    ref = jax.device_get(jax.jit(renderers.make_batch_renderer(m, size, size, 1))(template))
     lines = []
     for name, pr in renderers.items():
         got = jax.device_get(jax.jit(pr)(template))
@@ -131,7 +131,9 @@ def main() -> None:
         template, poses = make_poses(m, num_envs, args.pose_sets)
         rows = []  # (name, fn, out_of, tests per pixel or None)
         if "jax" in args.backends:
-            fn = render.make_batch_renderer(m, size, size, num_envs, backend="jax", cameras=CAMERAS)
+            fn = renderers.make_batch_renderer(
+                m, size, size, num_envs, backend="jax", cameras=CAMERAS
+            )
             rows.append(("jax caster", fn, lambda f: f.rgb, None))
         pallas = {}
         if "pallas" in args.backends:
@@ -147,7 +149,7 @@ def main() -> None:
                     if not args.no_kernel_only:
                         rows.append((name + " kernel only", pr.keys, lambda k: k, tests))
         if "warp" in args.backends and have_warp:
-            fn = render.make_batch_renderer(
+            fn = renderers.make_batch_renderer(
                 m, size, size, num_envs, backend="warp", cameras=CAMERAS
             )
             rows.append(("warp renderer", fn, lambda f: f.rgb, None))

@@ -27,7 +27,7 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
-from mjx_reach import render
+from mjx_reach import render, renderers
 
 ENV_AXIS = "envs"
 """Mesh axis the envs are split over in a multi-device run (`sharding.py`)."""
@@ -377,7 +377,7 @@ class VecReachEnv:
         self.num_envs = num_envs
         cfg = env.config
         self._render = (
-            render.make_batch_renderer(
+            renderers.make_batch_renderer(
                 env.mj_model,
                 cfg.image_size,
                 cfg.image_size,

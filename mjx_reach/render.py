@@ -34,16 +34,17 @@ through a `lax.map`, so the geom loop is one fused XLA loop per camera with one 
 There are no per-geom early outs: in a dense, vectorised program they become selects and save
 no work, so the per-test arithmetic is kept minimal instead.
 
-`make_batch_renderer(..., backend="pallas")` runs the same per-pixel code as one fused Pallas
-kernel per batch (`mjx_reach.render_pallas`), with geoms culled per tile of pixels.
-`make_batch_renderer(..., backend="warp")` instead calls MJX's Warp batch renderer
-(`mjx.render_with_segmentation`) and converts its output to the same `Frames` layout.
+`mjx_reach.render_pallas` runs the same per-pixel code as one fused Pallas kernel per batch,
+with geoms culled per tile of pixels; the helpers it shares with this caster (`geom_coefs`,
+`key_layout`, `decode_keys`, `hit_sphere`, `GEOM_FRAME_TESTS`) are public: they are the contract
+between the two. `mjx_reach.renderers.make_batch_renderer` picks a backend (this caster, the
+Pallas kernel or MJX's Warp renderer, `mjx_reach.render_warp`).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -51,7 +52,6 @@ import mujoco
 import numpy as np
 from flax import struct
 from mujoco import mjx
-from mujoco.mjx._src import math as mjx_math
 
 PLANE = int(mujoco.mjtGeom.mjGEOM_PLANE)
 SPHERE = int(mujoco.mjtGeom.mjGEOM_SPHERE)
@@ -201,7 +201,7 @@ def make_scene(
     )
 
 
-def _geom_coefs(scene: Scene, data: mjx.Data) -> tuple[jax.Array, list[list[int]]]:
+def geom_coefs(scene: Scene, data: mjx.Data) -> tuple[jax.Array, list[list[int]]]:
     """Per-(camera, geom) constants of the pixel loop, packed into one array.
 
     Returns:
@@ -275,18 +275,18 @@ def render(scene: Scene, data: mjx.Data) -> Frames:
     Returns:
       Frames with rgb (C, H, W, 3) uint8, depth (C, H, W) float32, seg (C, H, W) int32.
     """
-    k, slots = _geom_coefs(scene, data)
+    k, slots = geom_coefs(scene, data)
     # One camera at a time: the loop's output is materialised once, so XLA fuses the whole geom
     # loop into one kernel per camera instead of re-evaluating it inside each output's fusion
     # (depth, seg and 3 rgb channels: 5x the work on CPU).
     best = jax.lax.map(lambda a: _nearest_key(scene, slots, *a), (k, scene.ray_x, scene.ray_y))
-    return _decode(scene, best)
+    return decode_keys(scene, best)
 
 
-def _decode(scene: Scene, best: jax.Array) -> Frames:
+def decode_keys(scene: Scene, best: jax.Array) -> Frames:
     """Frames of packed keys `best` (..., C, H, W) uint32 (any leading axes), as `_nearest_key`
     makes them; colour and id are gathered once from small tables."""
-    low, base, shift = _key_layout(scene)
+    low, base, shift = key_layout(scene)
     idx = best & ((1 << scene.id_bits) - 1)
     hit_any = idx != (1 << scene.id_bits) - 1
     half = (1 << shift) >> 1  # decode t to the middle of its truncated interval
@@ -307,28 +307,27 @@ def _nearest_key(
     """Packed key of the nearest hit per pixel of one camera.
 
     Args:
-      slots, k: from `_geom_coefs`, k for one camera: (K,); x, y: (H, W) its pixel rays.
+      slots, k: from `geom_coefs`, k for one camera: (K,); x, y: (H, W) its pixel rays.
 
     Returns:
       (H, W) uint32 keys `[ t's float bits above znear's | Lambert (LAM_BITS) | index ]`:
       positive floats order like their bit patterns, so the minimum key is the nearest hit and
       the loop carries one integer per pixel with one `min` per geom. A miss is all ones.
     """
-    low, base, shift = _key_layout(scene)
+    low, base, shift = key_layout(scene)
     far_key = np.uint32(0xFFFFFFFF)
     lam_scale = float((1 << LAM_BITS) - 1)
     best = jnp.full(x.shape, far_key, jnp.uint32)
     for g, (gtype, size) in enumerate(zip(scene.geom_type, scene.geom_size, strict=True)):
         q = [k[i] for i in slots[g]]  # scalars
         if gtype == SPHERE:
-            t, hit, lam = _sphere(x, y, q)
+            t, hit, lam = hit_sphere(x, y, q)
         else:
             # Ray direction in the geom frame: M @ (x, y, -1).
             dx = q[0] * x + q[1] * y - q[2]
             dy = q[3] * x + q[4] * y - q[5]
             dz = q[6] * x + q[7] * y - q[8]
-            fn = {PLANE: _plane, BOX: _box, CAPSULE: _capsule, CYLINDER: _cylinder}
-            t, hit, lam = fn.get(gtype, _ellipsoid)(dx, dy, dz, q[9:], size)
+            t, hit, lam = GEOM_FRAME_TESTS[gtype](dx, dy, dz, q[9:], size)
         lam_q = (jnp.clip(lam, 0.0, 1.0) * lam_scale + 0.5).astype(jnp.uint32)
         t_bits = (jax.lax.bitcast_convert_type(t, jnp.uint32) - base) >> shift
         key = (t_bits << low) | (lam_q << scene.id_bits) | g
@@ -341,7 +340,7 @@ def _float_bits(v: float) -> int:
     return int(np.asarray(v, np.float32).view(np.int32))
 
 
-def _key_layout(scene: Scene) -> tuple[int, int, int]:
+def key_layout(scene: Scene) -> tuple[int, int, int]:
     """(low, base, shift) of the packed key: t's float bits minus `base` (znear's), shifted right
     by `shift` to fit the 32 - low bits above the Lambert term and the index."""
     low = scene.id_bits + LAM_BITS
@@ -350,7 +349,7 @@ def _key_layout(scene: Scene) -> tuple[int, int, int]:
     return low, base, max(0, span.bit_length() - (32 - low))
 
 
-def _sphere(x, y, q):
+def hit_sphere(x, y, q):
     """Sphere in the camera frame. q: c_x, c_y, -c_z, |c|^2 - r^2, l_x/r, l_y/r, -l_z/r, c.l/r."""
     cx, cy, mcz, cc, lx, ly, mlz, cl = q
     dd = x * x + y * y + 1.0  # |d|^2
@@ -361,7 +360,7 @@ def _sphere(x, y, q):
     return t, disc >= 0.0, lam
 
 
-def _plane(dx, dy, dz, q, size):
+def hit_plane(dx, dy, dz, q, size):
     """Plane z = 0 of the geom frame, finite where size > 0, seen from both sides (as MuJoCo's
     OpenGL renderer draws it; its ray rule `mj_ray` only sees the +z side). q: o, l_z."""
     ox, oy, oz, lz = q
@@ -381,7 +380,7 @@ def _slab(d, k_lo, k_hi):
     return jnp.minimum(ta, tb), jnp.maximum(ta, tb)
 
 
-def _box(dx, dy, dz, q, size):
+def hit_box(dx, dy, dz, q, size):
     """Box of half-sizes `size` centred in the geom frame. q: -s - o (3), s - o (3), l (3)."""
     nx, fx = _slab(dx, q[0], q[3])
     ny, fy = _slab(dy, q[1], q[4])
@@ -398,7 +397,7 @@ def _box(dx, dy, dz, q, size):
     return t, t <= t_out, lam
 
 
-def _capsule(dx, dy, dz, q, size):
+def hit_capsule(dx, dy, dz, q, size):
     """Capsule of radius size[0], half-length size[1] along z. q: o (3), l / r (3), c_cyl."""
     ox, oy, oz, lx, ly, lz, c_cyl = q
     h = size[1]
@@ -423,7 +422,7 @@ def _capsule(dx, dy, dz, q, size):
     return t, hit, lam
 
 
-def _cylinder(dx, dy, dz, q, size):
+def hit_cylinder(dx, dy, dz, q, size):
     """Cylinder of radius size[0], half-height size[1] along z.
 
     q: o_x, o_y, l_x / r, l_y / r, l_z, c_cyl, -h - o_z, h - o_z.
@@ -442,7 +441,7 @@ def _cylinder(dx, dy, dz, q, size):
     return t, hit, lam
 
 
-def _ellipsoid(dx, dy, dz, q, size):
+def hit_ellipsoid(dx, dy, dz, q, size):
     """Ellipsoid as a unit sphere in coordinates scaled by 1 / size (folded into M and o).
 
     q: o' (3), l / size (3), |o'|^2 - 1.
@@ -459,135 +458,13 @@ def _ellipsoid(dx, dy, dz, q, size):
     return t, disc >= 0.0, lam
 
 
-def make_batch_renderer(
-    mj_model: mujoco.MjModel,
-    width: int,
-    height: int,
-    batch_size: int,
-    backend: str = "jax",
-    cameras: Sequence[str] = DEFAULT_CAMERAS,
-) -> Callable[[mjx.Data], Frames]:
-    """A renderer for a batch of `batch_size` envs' `mjx.Data` (leading axis B).
-
-    Args:
-      mj_model: the MuJoCo model.
-      width, height: image size in pixels.
-      batch_size: B. "jax" and "pallas" work for any B; "warp" is built for exactly B worlds.
-      backend: "jax" (`jax.vmap(render)`, this module's caster), "pallas" (the same caster as
-        one fused Pallas kernel with per-tile geom culling, `mjx_reach.render_pallas`: Triton on
-        a GPU, Pallas's interpreter elsewhere, which is slow and meant for tests) or "warp"
-        (MJX's Warp batch renderer, needs `warp-lang`).
-      cameras: camera names, in output order.
-
-    Returns:
-      `fn(data) -> Frames` with rgb (B, C, H, W, 3) uint8, depth (B, C, H, W) float32 and
-      seg (B, C, H, W) int32, for batched JAX-impl `mjx.Data` (poses up to date). Not jitted:
-      call it inside your jitted step, or wrap it in `jax.jit`.
-    """
-    if backend == "jax":
-        scene = make_scene(mj_model, width, height, cameras)
-        return jax.vmap(lambda d: render(scene, d))
-    if backend == "pallas":
-        from mjx_reach import render_pallas  # imports this module; loaded only when asked for
-
-        return render_pallas.make_renderer(mj_model, width, height, cameras)
-    if backend == "warp":
-        return _make_warp_renderer(mj_model, width, height, batch_size, cameras)
-    raise ValueError(f"backend must be 'jax', 'pallas' or 'warp', got {backend!r}")
-
-
-_WARP_CONTEXTS: list = []
-
-
-def _make_warp_renderer(
-    m: mujoco.MjModel, width: int, height: int, batch_size: int, cameras: Sequence[str]
-) -> Callable[[mjx.Data], Frames]:
-    """MJX's Warp batch renderer, converted to `Frames` (same camera and row order, depth, ids)."""
-    try:
-        import mujoco.mjx.warp as mjxw
-        import warp  # noqa: F401
-    except ImportError as e:
-        raise ImportError('backend="warp" needs warp-lang: pip install -e ".[warp]"') from e
-    if not mjxw.WARP_INSTALLED:
-        raise ImportError('backend="warp" needs a working warp-lang: pip install -e ".[warp]"')
-
-    scene = make_scene(m, width, height, cameras)
-    m_warp = mjx.put_model(m, impl="warp")
-    rc = mjx.create_render_context(
-        m,
-        nworld=batch_size,
-        cam_res=(width, height),
-        render_rgb=True,
-        render_depth=True,
-        render_seg=True,
-        use_textures=False,
-        use_shadows=False,
-        enabled_geom_groups=list(VISIBLE_GROUPS),
-        cam_active=list(cameras),
-        background_color=(*BACKGROUND, 1.0),
-    )
-    ctx = rc.pytree()
-    n_pix = width * height
-    rgb_adr = [int(a) for a in rc.rgb_adr.numpy()]
-    depth_adr = [int(a) for a in rc.depth_adr.numpy()]
-    seg_adr = [int(a) for a in rc.seg_adr.numpy()]
-
-    # Warp Data for B worlds; only the poses read by the renderer are replaced at each call.
-    # Lights on the world body are static, so their world pose comes from one mj_forward.
-    mj_data = mujoco.MjData(m)
-    mujoco.mj_forward(m, mj_data)
-    template = jax.vmap(lambda _: mjx.make_data(m, impl="warp"))(jnp.arange(batch_size))
-    template = template.tree_replace(
-        {
-            "_impl.light_xpos": jnp.broadcast_to(
-                jnp.asarray(mj_data.light_xpos, jnp.float32), template._impl.light_xpos.shape
-            ),
-            "_impl.light_xdir": jnp.broadcast_to(
-                jnp.asarray(mj_data.light_xdir, jnp.float32), template._impl.light_xdir.shape
-            ),
-        }
-    )
-
-    # mujoco-mjx 4.1's Warp renderer reads geom orientations as quaternions (`_impl.geom_xquat`),
-    # 3.17's as matrices (`geom_xmat`). MuJoCo's own rule gives the quaternion exactly: the
-    # body's orientation times the geom's local one.
-    geom_quat = jnp.asarray(m.geom_quat, jnp.float32)
-    geom_body = jnp.asarray(m.geom_bodyid)
-    reads_quat = hasattr(template._impl, "geom_xquat")
-
-    def fn(data: mjx.Data) -> Frames:
-        d = template.replace(
-            geom_xpos=data.geom_xpos,
-            geom_xmat=data.geom_xmat,
-            cam_xpos=data.cam_xpos,
-            cam_xmat=data.cam_xmat,
-        )
-        if reads_quat:
-            body_quat = data.xquat[:, geom_body]  # (B, ngeom, 4)
-            local = jnp.broadcast_to(geom_quat, body_quat.shape)
-            xquat = jax.vmap(jax.vmap(mjx_math.quat_mul))(body_quat, local)
-            d = d.tree_replace({"_impl.geom_xquat": xquat})
-        d = mjx.refit_bvh(m_warp, d, ctx)
-        rgb_p, depth_p, seg_p, _ = mjx.render_with_segmentation(m_warp, d, ctx)
-
-        def take(x, adr):  # (B, n_total, ...) -> (B, H, W, ...) for one camera
-            x = jax.lax.slice_in_dim(x, adr, adr + n_pix, axis=1)
-            return x.reshape((x.shape[0], height, width) + x.shape[2:])
-
-        rgb, depth, seg = [], [], []
-        for c in range(len(cameras)):
-            packed = take(rgb_p, rgb_adr[c])  # uint32: r in bits 16-23, g 8-15, b 0-7
-            rgb.append(
-                jnp.stack([(packed >> s) & 0xFF for s in (16, 8, 0)], axis=-1).astype(jnp.uint8)
-            )
-            seg_c = take(seg_p, seg_adr[c])[..., 0].astype(jnp.int32)
-            seg.append(seg_c)
-            depth.append(jnp.where(seg_c >= 0, take(depth_p, depth_adr[c]), scene.zfar))
-        return Frames(
-            rgb=jnp.stack(rgb, axis=1), depth=jnp.stack(depth, axis=1), seg=jnp.stack(seg, axis=1)
-        )
-
-    # Warp frees a context's buffers when the Python object dies, even while an asynchronously
-    # dispatched render still needs them: keep every context for the life of the process.
-    _WARP_CONTEXTS.append(rc)
-    return fn
+GEOM_FRAME_TESTS = {
+    PLANE: hit_plane,
+    BOX: hit_box,
+    CAPSULE: hit_capsule,
+    CYLINDER: hit_cylinder,
+    ELLIPSOID: hit_ellipsoid,
+}
+"""Hit test of every type but the sphere (`hit_sphere`, in the camera frame), in the geom frame:
+`(dx, dy, dz, q, size) -> (t, hit, lambert)` with the ray direction `d` and the geom's packed
+constants `q` after M's 9 (`geom_coefs`). The contract between this caster and the Pallas one."""

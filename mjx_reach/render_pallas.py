@@ -3,11 +3,11 @@
 Same per-pixel code and the same packed key as `render.render`: one program per (env, camera,
 tile of TH x TW pixels) runs the unrolled geom loop over its tile with a running `min` of the key
 in registers and writes only that key (int32) per pixel; the decode into colour, depth and seg
-(`render._decode`) stays in plain JAX, so XLA fuses it with whatever reads the frames and drops
+(`render.decode_keys`) stays in plain JAX, so XLA fuses it with whatever reads the frames and drops
 the outputs nobody reads.
 
 Per (env, camera) the kernel reads one row of float32 constants, by scalar loads:
-- the `(C, K)` array of `render._geom_coefs` (vmapped over envs, outside the kernel): each geom's
+- the `(C, K)` array of `render.geom_coefs` (vmapped over envs, outside the kernel): each geom's
   `M = R_geom^T R_cam`, camera origin and light in the geom frame, offsets;
 - 4 more columns per geom other than a plane: the screen-space bounding rectangle of the geom in
   pixel coordinates `[u_lo, u_hi, v_lo, v_hi]` (column u, row v of pixel centres).
@@ -101,7 +101,7 @@ def _pow2(n: int) -> bool:
 
 class PallasRenderer:
     """`fn(data) -> Frames` for a batch of envs' `mjx.Data` (leading axis B), as
-    `render.make_batch_renderer(..., backend="pallas")` returns it.
+    `renderers.make_batch_renderer(..., backend="pallas")` returns it.
 
     Args:
       mj_model, width, height, cameras: as `render.make_scene`.
@@ -243,7 +243,7 @@ class PallasRenderer:
         found: list = []
 
         def one(d):
-            k, slots = render._geom_coefs(sc, d)
+            k, slots = render.geom_coefs(sc, d)
             found.append(slots)
             rects = self._rects(d)  # (C, G, 4)
             culled = [g for g, t in enumerate(sc.geom_type) if t != PLANE]
@@ -347,27 +347,21 @@ class PallasRenderer:
 
     def __call__(self, data: mjx.Data) -> Frames:
         key = jax.lax.bitcast_convert_type(self.keys(data) ^ _SIGN, jnp.uint32)
-        return render._decode(self.scene, key)
+        return render.decode_keys(self.scene, key)
 
 
 def _geom_key(scene: Scene, g: int, gtype: int, size, q, x, y) -> jax.Array:
-    """int32 key of geom g over a tile (KEY_MISS where it is not hit): `render._nearest_key`'s
+    """int32 key of geom g over a tile (KEY_MISS where it is not hit): `render.render`'s
     per-geom step, the same closed-form tests, with the key's order moved onto int32."""
-    low, base, shift = render._key_layout(scene)
+    low, base, shift = render.key_layout(scene)
     if gtype == SPHERE:
-        t, hit, lam = render._sphere(x, y, q)
+        t, hit, lam = render.hit_sphere(x, y, q)
     else:
         # Ray direction in the geom frame: M @ (x, y, -1).
         dx = q[0] * x + q[1] * y - q[2]
         dy = q[3] * x + q[4] * y - q[5]
         dz = q[6] * x + q[7] * y - q[8]
-        fn = {
-            PLANE: render._plane,
-            BOX: render._box,
-            CAPSULE: render._capsule,
-            CYLINDER: render._cylinder,
-        }.get(gtype, render._ellipsoid)
-        t, hit, lam = fn(dx, dy, dz, q[9:], size)
+        t, hit, lam = render.GEOM_FRAME_TESTS[gtype](dx, dy, dz, q[9:], size)
     lam_q = (jnp.clip(lam, 0.0, 1.0) * float((1 << LAM_BITS) - 1) + 0.5).astype(jnp.int32)
     # For a valid t (znear < t < zfar) the difference is >= 0, so the arithmetic shift is the
     # logical one of the uint32 key; invalid t are dropped below.
@@ -384,5 +378,5 @@ def make_renderer(
     cameras: Sequence[str] = DEFAULT_CAMERAS,
     **options,
 ) -> Callable[[mjx.Data], Frames]:
-    """`render.make_batch_renderer(..., backend="pallas")`: see `PallasRenderer` for `options`."""
+    """`renderers.make_batch_renderer(..., backend="pallas")`; `options`: see `PallasRenderer`."""
     return PallasRenderer(mj_model, width, height, cameras, **options)

@@ -22,7 +22,7 @@ import pytest  # noqa: E402
 from mujoco import mjx  # noqa: E402
 from primitives_scene import PRIMITIVES_XML  # noqa: E402
 
-from mjx_reach import render  # noqa: E402
+from mjx_reach import render, renderers  # noqa: E402
 from mjx_reach.env import make_pose_sampler  # noqa: E402
 
 SIZE = 64  # the env's image size; the ball spans ~10-40 pixels of the front camera
@@ -115,7 +115,7 @@ def states(make_states):
 def traced_renderer(mj_model):
     """`jit(make_batch_renderer(...))` counting its traces: (fn, counter dict)."""
     counter = {"traces": 0}
-    batch_render = render.make_batch_renderer(mj_model, SIZE, SIZE, N_STATES, cameras=CAMERAS)
+    batch_render = renderers.make_batch_renderer(mj_model, SIZE, SIZE, N_STATES, cameras=CAMERAS)
 
     def counted(data):
         counter["traces"] += 1
@@ -245,7 +245,7 @@ def test_segmentation_matches_mujoco_renderer(mujoco_seg, frames):
 def test_warp_backend_agrees(mj_model, states, frames):
     """(c) MJX's Warp batch renderer gives the same segmentation on >= 98% of pixels."""
     try:
-        warp_render = render.make_batch_renderer(mj_model, SIZE, SIZE, N_STATES, backend="warp")
+        warp_render = renderers.make_batch_renderer(mj_model, SIZE, SIZE, N_STATES, backend="warp")
     except ImportError as e:
         pytest.skip(f"warp-lang is not installed ({e})")
     warp = jax.device_get(jax.jit(warp_render)(states))
@@ -265,9 +265,9 @@ def test_warp_backend_agrees(mj_model, states, frames):
 def test_warp_missing_gives_install_hint(mj_model, monkeypatch):
     monkeypatch.setitem(sys.modules, "warp", None)  # `import warp` raises ImportError
     with pytest.raises(ImportError, match=r'pip install -e "\.\[warp\]"'):
-        render.make_batch_renderer(mj_model, 8, 8, 2, backend="warp")
+        renderers.make_batch_renderer(mj_model, 8, 8, 2, backend="warp")
     with pytest.raises(ValueError, match="backend"):
-        render.make_batch_renderer(mj_model, 8, 8, 2, backend="opengl")
+        renderers.make_batch_renderer(mj_model, 8, 8, 2, backend="opengl")
 
 
 def test_all_primitive_types_match_mujoco():

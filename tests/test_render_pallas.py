@@ -14,7 +14,7 @@ import pytest
 from mujoco import mjx
 from primitives_scene import PRIMITIVES_XML
 
-from mjx_reach import render, render_pallas
+from mjx_reach import render, render_pallas, renderers
 from mjx_reach.env import make_pose_sampler
 
 SIZE = 32  # tiles of 16 x 16: 4 per camera
@@ -40,7 +40,7 @@ def states(make_states):
 
 @pytest.fixture(scope="module")
 def reference(mj_model, states) -> render.Frames:
-    fn = jax.jit(render.make_batch_renderer(mj_model, SIZE, SIZE, N_STATES, backend="jax"))
+    fn = jax.jit(renderers.make_batch_renderer(mj_model, SIZE, SIZE, N_STATES, backend="jax"))
     return jax.device_get(fn(states))
 
 
@@ -48,7 +48,7 @@ def reference(mj_model, states) -> render.Frames:
 def traced_pallas(mj_model):
     """`jit(make_batch_renderer(..., backend="pallas"))` counting its traces."""
     counter = {"traces": 0}
-    fn = render.make_batch_renderer(mj_model, SIZE, SIZE, N_STATES, backend="pallas")
+    fn = renderers.make_batch_renderer(mj_model, SIZE, SIZE, N_STATES, backend="pallas")
 
     def counted(data):
         counter["traces"] += 1
@@ -89,7 +89,7 @@ def test_jits_once(traced_pallas, states, make_states, frames, mj_model):
     again, new = jax.device_get(fn(states)), jax.device_get(fn(other))
     assert counter["traces"] == 1
     np.testing.assert_array_equal(again.seg, frames.seg)
-    ref = jax.jit(render.make_batch_renderer(mj_model, SIZE, SIZE, N_STATES))(other)
+    ref = jax.jit(renderers.make_batch_renderer(mj_model, SIZE, SIZE, N_STATES))(other)
     _assert_agrees(new, jax.device_get(ref))
 
 
@@ -112,7 +112,7 @@ def test_bounding_rectangles_cover_every_hit(mj_model, make_states):
     v = np.arange(size, dtype=np.float32)[:, None]
 
     def outside(d):  # pixels hit outside their geom's rectangle, all geoms and cameras
-        k, slots = render._geom_coefs(sc, d)
+        k, slots = render.geom_coefs(sc, d)
         rects = pr._rects(d)  # (C, G, 4)
 
         def camera(k, x, y, rects):
@@ -139,7 +139,7 @@ def test_all_primitive_types_and_padded_tiles():
     width, height, cams = 56, 40, ("top", "side")
     data = jax.tree.map(lambda x: x[None], mjx.put_data(m, d))
     ref = jax.device_get(
-        jax.jit(render.make_batch_renderer(m, width, height, 1, cameras=cams))(data)
+        jax.jit(renderers.make_batch_renderer(m, width, height, 1, cameras=cams))(data)
     )
     pr = render_pallas.PallasRenderer(m, width, height, cams, tile=(16, 16))
     got = jax.device_get(jax.jit(pr)(data))
