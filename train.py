@@ -26,7 +26,7 @@ import numpy as np
 import tyro
 from tqdm import tqdm
 
-from mjx_reach import checkpoint, curl, evaluation, logs, sac, sharding, training
+from mjx_reach import checkpoint, curl, evaluation, logs, run_dir, sac, sharding, training
 from mjx_reach.detector.model import Detector
 from mjx_reach.detector.saved import load_detector as load_saved_detector
 from mjx_reach.detector.saved import save_detector
@@ -315,7 +315,7 @@ def train(args: TrainArgs) -> None:
 def run(args: TrainArgs, mesh: jax.sharding.Mesh, fresh: training.Trainer | None) -> None:
     """The run once every flag is checked: `fresh`'s new run, or resume; train, log, save."""
     logdir = args.logdir or default_logdir(args)
-    checkpoint.prepare_run_dir(logdir, overwrite=args.overwrite, resume=args.resume)
+    run_dir.prepare_run_dir(logdir, overwrite=args.overwrite, resume=args.resume)
     ckpt_dir = checkpoint.checkpoint_dir(logdir)
 
     if args.resume:

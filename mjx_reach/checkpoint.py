@@ -5,16 +5,14 @@ A shell helper (it does I/O). One checkpoint is one training step's state pytree
 keys, large uint8 replay buffers) saved with the run's config as JSON beside it, so that eval can
 read the config first, build an abstract state from it, then restore into that.
 
-Layout of a run directory (see `prepare_run_dir`)::
+The checkpoints of a run live in `checkpoint_dir(logdir)`; the rest of the run directory (its
+layout, and when it may be cleared or continued) is `run_dir.py`'s. Inside it::
 
-    <logdir>/
-      .mjx_reach_run           marker: this directory is a run directory (may be cleared)
-      metrics.csv, events.*    logs (`mjx_reach.logs`)
-      checkpoints/             `checkpoint_dir(logdir)`: the directory every function here takes
-        <step>/                one checkpoint, e.g. checkpoints/20000/
-          state/               the pytree (Orbax StandardSave: OCDBT/zarr, zstd-compressed)
-          config/metadata      the config dict as JSON (Orbax JsonSave)
-        <step>.orbax-checkpoint-tmp-*   a save in progress or interrupted: ignored
+    checkpoints/
+      <step>/                one checkpoint, e.g. checkpoints/20000/
+        state/               the pytree (Orbax StandardSave: OCDBT/zarr, zstd-compressed)
+        config/metadata      the config dict as JSON (Orbax JsonSave)
+      <step>.orbax-checkpoint-tmp-*   a save in progress or interrupted: ignored
 
 Notes on Orbax 0.12.8 that this module relies on or guards against:
 
@@ -38,7 +36,6 @@ import json
 import logging
 import math
 import os
-import shutil
 import typing
 from collections.abc import Mapping
 from pathlib import Path
@@ -53,18 +50,11 @@ T = TypeVar("T")
 PathLike = str | os.PathLike
 
 CHECKPOINT_SUBDIR = "checkpoints"
-RUN_MARKER = ".mjx_reach_run"
-# Entries that mark a directory as a run directory, which `overwrite=True` may clear.
-_RUN_ENTRIES = (RUN_MARKER, CHECKPOINT_SUBDIR, "metrics.csv")
 _MAX_LISTED = 8
 
 
 class CheckpointError(RuntimeError):
     """A checkpoint cannot be saved, found or restored; the message says why and how to fix it."""
-
-
-class RunDirError(CheckpointError):
-    """A run directory cannot be used as asked (fresh run into old results, resume from nothing)."""
 
 
 def checkpoint_dir(logdir: PathLike) -> Path:
@@ -133,8 +123,8 @@ class CheckpointSaver:
             raise CheckpointError(
                 f"Not saving step {step} in {self.directory}: it already holds a checkpoint at "
                 f"step {latest}, and Orbax would skip this save silently. Fix: save only steps "
-                "after the one you resumed from, or start a new run (prepare_run_dir with "
-                "overwrite=True)."
+                "after the one you resumed from, or start a new run (run_dir.prepare_run_dir "
+                "with overwrite=True)."
             )
         args = ocp.args.Composite(
             state=ocp.args.StandardSave(_drop_empty(state)), config=ocp.args.JsonSave(config)
@@ -162,10 +152,6 @@ class CheckpointSaver:
     def latest_step(self) -> int | None:
         """The newest finished (or pending) checkpoint's step, None if there is none."""
         return self._manager.latest_step()
-
-    def all_steps(self) -> list[int]:
-        """The steps of the checkpoints kept, ascending."""
-        return sorted(self._manager.all_steps())
 
     def restore(self, abstract: T, step: int | None = None) -> tuple[T, dict[str, Any], int]:
         """`restore(self.directory, abstract, step)` after waiting for the pending save."""
@@ -287,57 +273,6 @@ def restore(
     return state, config, step
 
 
-def prepare_run_dir(logdir: PathLike, overwrite: bool = False, resume: bool = False) -> Path:
-    """Make `logdir` ready for a run, never overwriting a previous run's results silently.
-
-    - fresh run (`resume=False`): `logdir` must be missing or empty; with `overwrite=True` a
-      previous run's directory (one with a `.mjx_reach_run` marker, `checkpoints/` or
-      `metrics.csv`) is emptied first. A non-empty directory that does not look like a run
-      directory is never deleted.
-    - `resume=True`: `logdir` must hold a checkpoint in `checkpoints/`; nothing is deleted.
-
-    Returns:
-        `logdir` as an absolute path, existing and marked as a run directory.
-
-    Raises:
-        RunDirError: as above, or both `overwrite` and `resume` are set.
-    """
-    path = Path(logdir).absolute()
-    if overwrite and resume:
-        raise RunDirError(
-            "overwrite=True and resume=True contradict each other: choose one (resume continues "
-            f"the run in {path}, overwrite deletes it)."
-        )
-    if resume:
-        if latest_step(checkpoint_dir(path)) is None:
-            raise RunDirError(
-                f"Cannot resume: no checkpoint in {checkpoint_dir(path)}. Fix: check the logdir, "
-                "or start a fresh run without resume (with overwrite=True to clear old logs)."
-            )
-        return path
-    if path.exists() and not path.is_dir():
-        raise RunDirError(f"logdir {path} exists and is not a directory: choose another logdir.")
-    entries = (
-        sorted(p.name for p in path.iterdir() if p.name != RUN_MARKER) if path.is_dir() else []
-    )
-    if entries and not overwrite:
-        raise RunDirError(
-            f"logdir {path} already holds {_listing(entries)} from an earlier run. Fix: pass "
-            "resume=True to continue it, overwrite=True to delete it, or choose another logdir."
-        )
-    if entries:
-        _refuse_to_clear(path, entries)
-        for name in entries:
-            child = path / name
-            if child.is_dir() and not child.is_symlink():
-                shutil.rmtree(child)
-            else:
-                child.unlink()
-    path.mkdir(parents=True, exist_ok=True)
-    (path / RUN_MARKER).touch()
-    return path
-
-
 # --- helpers -------------------------------------------------------------------------------------
 
 
@@ -382,7 +317,7 @@ def _find_step(directory: PathLike, step: int | None) -> tuple[Path, int]:
             hint = f" Did you mean its {CHECKPOINT_SUBDIR}/ folder, {path / CHECKPOINT_SUBDIR}?"
         partial = [p.name for p in path.iterdir() if "tmp" in p.name]
         if partial:
-            hint += f" Only unfinished saves were found: {_listing(partial)}."
+            hint += f" Only unfinished saves were found: {listing(partial)}."
         raise CheckpointError(
             f"Checkpoint directory {path} holds no checkpoint (no finished <step>/ folder).{hint} "
             "Fix: train until the first save, or point at another run."
@@ -438,11 +373,11 @@ def _raise_if_differ(path: Path, step: int, stored: dict, target: dict) -> None:
         return
     parts = []
     if missing:
-        parts.append(f"in the target but not the checkpoint: {_listing(missing)}")
+        parts.append(f"in the target but not the checkpoint: {listing(missing)}")
     if extra:
-        parts.append(f"in the checkpoint but not the target: {_listing(extra)}")
+        parts.append(f"in the checkpoint but not the target: {listing(extra)}")
     if differ:
-        parts.append(f"shape/dtype differ: {_listing(differ)}")
+        parts.append(f"shape/dtype differ: {listing(differ)}")
     raise CheckpointError(
         f"Checkpoint {path / str(step)} does not match the abstract target; "
         + "; ".join(parts)
@@ -554,23 +489,9 @@ def _check_json(config: Mapping[str, Any]) -> dict[str, Any]:
     return dict(config)
 
 
-def _refuse_to_clear(path: Path, entries: list[str]) -> None:
-    """Refuse to delete a directory that is not (only) a previous run's output."""
-    home, cwd = Path.home().absolute(), Path.cwd().absolute()
-    if path in (Path(path.anchor), home) or path == cwd or path in cwd.parents:
-        raise RunDirError(
-            f"Refusing to clear {path} (the filesystem root, your home or the working directory "
-            "or one of its parents) even with overwrite=True. Fix: use a dedicated logdir."
-        )
-    if not any((path / name).exists() for name in _RUN_ENTRIES):
-        raise RunDirError(
-            f"Refusing to clear {path} with overwrite=True: it holds {_listing(entries)} but no "
-            f"{RUN_MARKER} marker, {CHECKPOINT_SUBDIR}/ or metrics.csv, so it does not look like "
-            "a run directory. Fix: choose another logdir, or empty it yourself."
-        )
-
-
-def _listing(items: list[str]) -> str:
+def listing(items: list[str]) -> str:
+    """`[a, b, ...]` of at most 8 items and how many more: for the messages here and in
+    `run_dir.py`."""
     shown = ", ".join(items[:_MAX_LISTED])
     more = f" and {len(items) - _MAX_LISTED} more" if len(items) > _MAX_LISTED else ""
     return f"[{shown}{more}]"

@@ -11,15 +11,11 @@ import pytest
 from flax import struct
 
 from mjx_reach.checkpoint import (
-    RUN_MARKER,
     CheckpointError,
     CheckpointSaver,
-    RunDirError,
     abstract_state,
-    checkpoint_dir,
     latest_step,
     load_config,
-    prepare_run_dir,
     restore,
 )
 
@@ -269,41 +265,6 @@ def test_mismatched_target(saved, change, expected):
     with pytest.raises(CheckpointError, match=expected) as info:
         restore(directory, abstract_state(change(make_state())))
     assert "load_config" in str(info.value)
-
-
-def test_prepare_run_dir_fresh_refuse_overwrite(tmp_path):
-    logdir = tmp_path / "run"
-    assert prepare_run_dir(logdir) == logdir.absolute()
-    assert (logdir / RUN_MARKER).exists()
-    prepare_run_dir(logdir)  # only the marker: still empty
-    save(checkpoint_dir(logdir), [1])
-    (logdir / "metrics.csv").write_text("step,x\n1,2\n")
-    with pytest.raises(RunDirError, match=r"already holds \[checkpoints, metrics\.csv\]"):
-        prepare_run_dir(logdir)
-    prepare_run_dir(logdir, overwrite=True)
-    assert [p.name for p in logdir.iterdir()] == [RUN_MARKER]
-
-
-def test_prepare_run_dir_resume(tmp_path):
-    logdir = tmp_path / "run"
-    with pytest.raises(RunDirError, match="Cannot resume"):
-        prepare_run_dir(logdir, resume=True)
-    prepare_run_dir(logdir)
-    (logdir / "metrics.csv").write_text("step\n")
-    with pytest.raises(RunDirError, match="Cannot resume: no checkpoint"):
-        prepare_run_dir(logdir, resume=True)
-    save(checkpoint_dir(logdir), [3])
-    assert prepare_run_dir(logdir, resume=True) == logdir.absolute()
-    assert latest_step(checkpoint_dir(logdir)) == 3
-    with pytest.raises(RunDirError, match="contradict"):
-        prepare_run_dir(logdir, overwrite=True, resume=True)
-
-
-def test_prepare_run_dir_never_clears_a_foreign_dir(tmp_path):
-    (tmp_path / "thesis.tex").write_text("precious")
-    with pytest.raises(RunDirError, match="does not look like a run directory"):
-        prepare_run_dir(tmp_path, overwrite=True)
-    assert (tmp_path / "thesis.tex").read_text() == "precious"
 
 
 def test_config_file_is_plain_json(saved):

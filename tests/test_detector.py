@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_reach import checkpoint
+from mjx_reach import checkpoint, run_dir
 from mjx_reach.detector import __main__ as cli
 from mjx_reach.detector import data
 from mjx_reach.detector.boxes import (
@@ -247,7 +247,7 @@ def test_cli_train_saves_and_reports(tmp_path, capsys):
     assert loaded.model.width_mult == 0.25 and saved_config(out).fit.decay_steps == 2
     shapes = jax.eval_shape(lambda: init_params(loaded.model, jax.random.key(0)))
     assert jax.tree.structure(loaded.params) == jax.tree.structure(shapes)
-    with pytest.raises(checkpoint.RunDirError):  # no silent overwrite of a finished run
+    with pytest.raises(run_dir.RunDirError):  # no silent overwrite of a finished run
         cli.main(argv)
 
     # `eval` scores the saved detector on the same held-out frames as train's report.

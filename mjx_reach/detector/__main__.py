@@ -22,7 +22,7 @@ from typing import Annotated
 import jax
 import tyro
 
-from mjx_reach import checkpoint
+from mjx_reach import checkpoint, run_dir
 from mjx_reach.detector.config import DetectorConfig
 from mjx_reach.detector.fit import init_train_state, make_train_chunk
 from mjx_reach.detector.metrics import DIFFICULT_PIXELS, evaluate
@@ -84,7 +84,7 @@ def train(
     """Train a detector for `steps` steps, checkpoint it into `out` and evaluate it."""
     from tqdm import tqdm
 
-    run_dir = checkpoint.prepare_run_dir(out, overwrite=overwrite)
+    out_dir = run_dir.prepare_run_dir(out, overwrite=overwrite)
     k_init, k_train, k_eval = _run_keys(seed)
     state = init_train_state(cfg, k_init)
     chunk = max(1, min(chunk, steps))
@@ -103,12 +103,12 @@ def train(
     # The fit and data settings go along as the run's record (`saved_config` reads them back).
     record = {"fit": dataclasses.asdict(cfg.fit), "data": dataclasses.asdict(cfg.data)}
     trained = Detector(cfg.model, state.params, cfg.inference)
-    save_detector(run_dir, trained, steps, steps=steps, batch_size=batch_size, **record)
+    save_detector(out_dir, trained, steps, steps=steps, batch_size=batch_size, **record)
     result = evaluate(cfg, state.params, k_eval, eval_frames)
     result.update(metrics)
     result["train/seconds"] = train_s
     result["train/frames_per_s"] = steps * batch_size / train_s
-    (run_dir / "eval.json").write_text(json.dumps(result, indent=2))
+    (out_dir / "eval.json").write_text(json.dumps(result, indent=2))
     return result
 
 
