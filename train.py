@@ -19,24 +19,15 @@ import math
 import sys
 import time
 from pathlib import Path
-from typing import Any, Literal
+from typing import Literal
 
 import jax
 import numpy as np
 import tyro
 from tqdm import tqdm
 
-from mjx_reach import checkpoint, curl, evaluation, logs, run_dir, sac, sharding, training
-from mjx_reach.detector.model import Detector
-from mjx_reach.detector.saved import load_detector as load_saved_detector
-from mjx_reach.detector.saved import save_detector
+from mjx_reach import checkpoint, curl, evaluation, logs, run_dir, runs, sac, sharding, training
 from mjx_reach.env import EnvConfig, ReachEnv, VecReachEnv
-from mjx_reach.pipelines import get_pipeline
-
-CONFIG_VERSION = 2  # 2: the state pipeline observes the tip (its nets take 12 inputs, not 9)
-PIXEL_BUFFER_SIZE = 100_000  # default replay capacity of the pipelines that store frames
-SPARSE_INIT_ALPHA = 0.01  # default initial temperature with --reward sparse
-BC_TARGET_ENTROPY = -18.0  # default entropy target with --bc-weight: -3 per action dimension
 
 
 @dataclasses.dataclass(frozen=True)
@@ -141,47 +132,30 @@ class EvalArgs:
 
 def build_configs(args: TrainArgs) -> tuple[training.TrainConfig, EnvConfig, sac.SACConfig]:
     """The run's frozen configs from the CLI flags (ValueError names any bad value)."""
-    sac_config = sac.SACConfig.paper() if args.preset == "paper" else cpu_or_gpu_default()
-    overrides = {
-        k: v
-        for k, v in (
-            ("batch_size", args.batch_size),
-            ("updates_per_step", args.updates_per_step),
-            ("buffer_size", args.buffer_size),
-        )
-        if v is not None
+    sizes = {
+        "batch_size": args.batch_size,
+        "updates_per_step": args.updates_per_step,
+        "buffer_size": args.buffer_size,
     }
-    for name, value in overrides.items():
-        if value < 1:
+    for name, value in sizes.items():
+        if value is not None and value < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
-    if args.init_alpha is not None:
-        if not args.init_alpha > 0:
-            raise ValueError(f"--init-alpha must be > 0, got {args.init_alpha}")
-        overrides["init_alpha"] = args.init_alpha
-    elif args.reward == "sparse":
-        overrides["init_alpha"] = SPARSE_INIT_ALPHA
-    if args.target_entropy is not None:
-        overrides["target_entropy"] = args.target_entropy
-    if args.bc_weight:
-        if args.bc_weight < 0 or args.demo_mode != "separate" or not args.demos:
-            raise ValueError(
-                f"--bc-weight {args.bc_weight} needs a value > 0 and demos in their own buffer: "
-                "pass --demos N --demo-mode separate"
-            )
-        overrides["bc_weight"] = args.bc_weight
-        overrides.setdefault("target_entropy", BC_TARGET_ENTROPY)
-    overrides["backup_entropy"] = (
-        args.reward != "sparse" if args.backup_entropy is None else args.backup_entropy
-    )
-    if args.buffer_size is None and "pixels" in get_pipeline(args.pipeline).obs_keys:
-        # A 64x64 two-camera frame is 24.6 kB: the paper's 1e5 transitions are 2.5 GB. The
-        # detector pipelines render too, but store 8 or 11 floats a step and keep the preset's.
-        overrides["buffer_size"] = min(sac_config.buffer_size, PIXEL_BUFFER_SIZE)
-    sac_config = dataclasses.replace(sac_config, **overrides)
+    if args.init_alpha is not None and not args.init_alpha > 0:
+        raise ValueError(f"--init-alpha must be > 0, got {args.init_alpha}")
     if args.checkpoint_every < 0:
         raise ValueError(f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
     if args.keep_checkpoints < 1:
         raise ValueError(f"--keep-checkpoints must be >= 1, got {args.keep_checkpoints}")
+    sac_config = runs.sac_config(
+        args.pipeline,
+        args.reward,
+        args.preset,
+        **sizes,
+        init_alpha=args.init_alpha,
+        target_entropy=args.target_entropy,
+        bc_weight=args.bc_weight,
+        backup_entropy=args.backup_entropy,
+    )
     train_config = training.TrainConfig(
         pipeline=args.pipeline,
         num_envs=args.num_envs,
@@ -194,80 +168,8 @@ def build_configs(args: TrainArgs) -> tuple[training.TrainConfig, EnvConfig, sac
         # Absolute, so `train.py eval` finds it from any working directory.
         detector=None if args.detector is None else str(args.detector.absolute()),
     )
-    env_config = EnvConfig(reward=args.reward, render_backend=resolve_backend(args.render_backend))
-    if args.pipeline == "curl":
-        args.curl.check_frames(env_config.image_size)
-    return train_config, env_config, sac_config
-
-
-def resolve_backend(name: str) -> str:
-    """`auto`: the Pallas (Triton) kernel on a GPU, else the JAX caster; both draw the same."""
-    if name == "auto":
-        return "pallas" if jax.default_backend() == "gpu" else "jax"
-    if name == "pallas" and jax.default_backend() != "gpu":
-        raise ValueError("--render-backend pallas needs a GPU (it is a Triton kernel); use jax")
-    return name
-
-
-def cpu_or_gpu_default() -> sac.SACConfig:
-    """The default preset, made smaller on a CPU so `python train.py` learns in minutes there."""
-    if jax.default_backend() == "cpu":
-        return sac.SACConfig(batch_size=256, updates_per_step=4, min_replay_size=5_000)
-    return sac.SACConfig()
-
-
-def configs_to_json(trainer: training.Trainer) -> dict[str, Any]:
-    return {
-        "version": CONFIG_VERSION,
-        "train": dataclasses.asdict(trainer.config),
-        "env": dataclasses.asdict(trainer.env_config),
-        "sac": dataclasses.asdict(trainer.sac_config),
-        "curl": dataclasses.asdict(trainer.curl_config),
-    }
-
-
-def trainer_from_json(config: dict[str, Any], run_dir: Path) -> training.Trainer:
-    """Rebuild the frozen configs of the run saved in `run_dir` (JSON lists back to tuples), and
-    load its detector (a relative `detector` path is inside `run_dir`)."""
-    if config.get("version") != CONFIG_VERSION:
-        raise checkpoint.CheckpointError(
-            f"checkpoint config version {config.get('version')!r} is not {CONFIG_VERSION}: it was "
-            "written by another version of mjx_reach; evaluate it with that version"
-        )
-
-    build = checkpoint.config_from_json
-    train_config = build(training.TrainConfig, config["train"])
-    return training.Trainer(
-        config=train_config,
-        env_config=build(EnvConfig, config["env"]),
-        sac_config=build(sac.SACConfig, config["sac"]),
-        # Runs saved before CURL existed carry no "curl" entry: the default is what they used.
-        curl_config=build(curl.CurlConfig, config.get("curl", {})),
-        detector=load_detector(train_config, run_dir),
-    )
-
-
-RUN_DETECTOR = "detector"
-"""Where a boxes or pixel run keeps the copy of its frozen detector, inside its run directory: the
-run is then evaluated with the detector it was trained with, wherever the original goes."""
-
-
-def load_detector(config: training.TrainConfig, base: Path = Path()) -> Detector | None:
-    """The frozen detector of the boxes and pixel pipelines, from `base / config.detector`
-    (CheckpointError if unusable)."""
-    if get_pipeline(config.pipeline).detector_mode is None:
-        return None
-    return load_saved_detector(base / config.detector)
-
-
-def keep_detector_copy(trainer: training.Trainer, logdir: Path) -> training.Trainer:
-    """Save the trainer's (already loaded) detector into `logdir` and point its config there."""
-    if trainer.detector is None:
-        return trainer
-    det, source = trainer.detector, trainer.config.detector
-    save_detector(logdir / RUN_DETECTOR, det, copied_from=source)
-    config = dataclasses.replace(trainer.config, detector=RUN_DETECTOR)
-    return dataclasses.replace(trainer, config=config)
+    backend = runs.resolve_backend(args.render_backend)
+    return train_config, EnvConfig(reward=args.reward, render_backend=backend), sac_config
 
 
 def default_logdir(args: TrainArgs) -> Path:
@@ -304,7 +206,7 @@ def train(args: TrainArgs) -> None:
             env_config,
             sac_config,
             curl_config=args.curl,
-            detector=load_detector(train_config),
+            detector=runs.load_detector(train_config),
         )
     # Traced under the mesh, so the per-env parts that XLA cannot split by itself (the Pallas
     # renderer's custom call) run one shard per device (`env.per_env_shard`).
@@ -319,14 +221,14 @@ def run(args: TrainArgs, mesh: jax.sharding.Mesh, fresh: training.Trainer | None
     ckpt_dir = checkpoint.checkpoint_dir(logdir)
 
     if args.resume:
-        trainer = trainer_from_json(checkpoint.load_config(ckpt_dir), logdir)
+        trainer = runs.trainer_from_json(checkpoint.load_config(ckpt_dir), logdir)
         if args.episodes is not None:
             trainer = dataclasses.replace(
                 trainer, config=dataclasses.replace(trainer.config, episodes=args.episodes)
             )
         sharding.check_batch_divisible(trainer.sac_config.batch_size, mesh.size)
     else:
-        trainer = keep_detector_copy(fresh, logdir)
+        trainer = runs.keep_detector_copy(fresh, logdir)
     cfg = trainer.config
     key = jax.random.key(cfg.seed)
     # Envs split over the mesh, params replicated; the epoch keeps that layout.
@@ -357,7 +259,7 @@ def run(args: TrainArgs, mesh: jax.sharding.Mesh, fresh: training.Trainer | None
             print(f"recording {cfg.demo_envs} expert demos ...")
         state = jax.jit(trainer.init, out_shardings=layout)(key)
         epoch = 0
-    config_json = configs_to_json(trainer)
+    config_json = runs.configs_to_json(trainer)
     (logdir / "config.json").write_text(json.dumps(config_json, indent=2))
 
     finished = int(state.stats.finished)
@@ -421,7 +323,7 @@ def evaluate(args: EvalArgs) -> None:
     ckpt_dir = args.checkpoint
     if (ckpt_dir / checkpoint.CHECKPOINT_SUBDIR).is_dir():
         ckpt_dir = ckpt_dir / checkpoint.CHECKPOINT_SUBDIR
-    trainer = trainer_from_json(checkpoint.load_config(ckpt_dir, args.step), ckpt_dir.parent)
+    trainer = runs.trainer_from_json(checkpoint.load_config(ckpt_dir, args.step), ckpt_dir.parent)
     if trainer.env_config.render_backend == "pallas" and jax.default_backend() != "gpu":
         # Trained on a GPU: the JAX caster draws the same frames here.
         env_config = dataclasses.replace(trainer.env_config, render_backend="jax")

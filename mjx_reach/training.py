@@ -155,6 +155,16 @@ class Trainer:
     `config.detector`), frozen; None for the others."""
 
     def __post_init__(self) -> None:
+        # The rules between the configs, here so that a run built in code meets them as the
+        # CLI's does (a bc_weight with prefill demos would clone nothing, silently).
+        bc, cfg = self.sac_config.bc_weight, self.config
+        if bc and (bc < 0 or cfg.demo_mode != "separate" or not cfg.demos):
+            raise ValueError(
+                f"--bc-weight {bc} (SACConfig.bc_weight) needs a value > 0 and demos in their own "
+                "buffer: pass --demos N --demo-mode separate (TrainConfig demos, demo_mode)"
+            )
+        if self.pipeline.contrastive:
+            self.curl_config.check_frames(self.env_config.image_size)
         if self.pipeline.detector_mode and self.detector is None:
             raise ValueError(
                 f"the {self.config.pipeline} pipeline needs its detector: load it from "
@@ -184,7 +194,6 @@ class Trainer:
         env_state = vec.reset(env_key)
         obs = _select(env_state.obs, pipe.obs_keys)
         if pipe.contrastive:
-            self.curl_config.check_frames(env.config.image_size)
             encoder = curl.make_encoder(self.curl_config)
         else:
             encoder = pipe.make_encoder()

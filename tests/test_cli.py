@@ -17,6 +17,7 @@ from pathlib import Path
 import jax
 import pytest
 
+from mjx_reach import runs
 from mjx_reach.detector.config import ModelConfig
 from mjx_reach.detector.model import Detector, init_params
 from mjx_reach.detector.saved import save_detector
@@ -133,12 +134,12 @@ def test_bad_value_with_overwrite_keeps_the_old_run(capsys, tmp_path):
 
 @pytest.mark.parametrize(
     ("pipeline", "capacity"),
-    [("curl", train.PIXEL_BUFFER_SIZE), ("image", train.PIXEL_BUFFER_SIZE), ("pixel", None)],
+    [("curl", runs.PIXEL_BUFFER_SIZE), ("image", runs.PIXEL_BUFFER_SIZE), ("pixel", None)],
 )
 def test_replay_capacity_is_cut_only_where_frames_are_stored(pipeline, capacity):
     args = train.TrainArgs(pipeline=pipeline, detector=Path("det") if pipeline == "pixel" else None)
     _, _, sac_config = train.build_configs(args)
-    preset = train.cpu_or_gpu_default().buffer_size
+    preset = runs.default_sac_config().buffer_size
     assert sac_config.buffer_size == (preset if capacity is None else capacity)
 
 
@@ -146,7 +147,7 @@ def test_replay_capacity_is_cut_only_where_frames_are_stored(pipeline, capacity)
     ("flags", "target"),
     [
         ({}, None),
-        ({"bc_weight": 10.0}, train.BC_TARGET_ENTROPY),
+        ({"bc_weight": 10.0}, runs.BC_TARGET_ENTROPY),
         ({"bc_weight": 10.0, "target_entropy": -9.0}, -9.0),
     ],
 )
@@ -265,7 +266,7 @@ def test_eval_of_a_run_saved_by_another_version(capsys, tiny_run, tmp_path):
     run, state = _broken_copy(tiny_run, tmp_path / "run")
     meta = state.parent / "config" / "metadata"
     config = json.loads(meta.read_text())
-    meta.write_text(json.dumps({**config, "version": train.CONFIG_VERSION - 1}))
+    meta.write_text(json.dumps({**config, "version": runs.CONFIG_VERSION - 1}))
 
     code, out, err = cli(capsys, "eval", "--checkpoint", run, "--episodes", "2")
 
@@ -306,7 +307,7 @@ def test_detector_run_is_evaluated_with_its_own_copy_of_the_detector(capsys, tmp
     code, _, err = cli(capsys, *TINY, "--episodes", "1", "--checkpoint-every", "0", *pixel)
     assert code == 0, err
     saved = json.loads((run / "config.json").read_text())["train"]["detector"]
-    assert saved == train.RUN_DETECTOR and (run / saved / "checkpoints").is_dir()
+    assert saved == runs.RUN_DETECTOR and (run / saved / "checkpoints").is_dir()
 
     shutil.rmtree(original)
     code, out, err = cli(capsys, "eval", "--checkpoint", run, "--episodes", "2")

@@ -1,0 +1,134 @@
+"""A run as the CLI, a notebook or a bench script builds it: the measured defaults between its
+configs, and its saved format (the configs as JSON beside every checkpoint, and the copy of its
+detector).
+
+`sac_config` gives the SAC settings a run of a pipeline and reward should use: the preset, then
+the defaults measured for that case (docs/RESULTS.md), then whatever is asked explicitly. The
+rules that are not defaults but requirements (cloning needs demos in their own buffer) are
+enforced by `training.Trainer` itself, however it is built.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any, Literal
+
+import jax
+
+from mjx_reach import checkpoint, curl, sac, training
+from mjx_reach.detector.model import Detector
+from mjx_reach.detector.saved import load_detector as load_saved_detector
+from mjx_reach.detector.saved import save_detector
+from mjx_reach.env import EnvConfig
+from mjx_reach.pipelines import get_pipeline
+
+CONFIG_VERSION = 2  # 2: the state pipeline observes the tip (its nets take 12 inputs, not 9)
+PIXEL_BUFFER_SIZE = 100_000  # default replay capacity of the pipelines that store frames
+SPARSE_INIT_ALPHA = 0.01  # default initial temperature with a sparse reward
+BC_TARGET_ENTROPY = -18.0  # default entropy target with behaviour cloning: -3 per action dimension
+RUN_DETECTOR = "detector"
+"""Where a boxes or pixel run keeps the copy of its frozen detector, inside its run directory: the
+run is then evaluated with the detector it was trained with, wherever the original goes."""
+
+
+def default_sac_config() -> sac.SACConfig:
+    """The default preset, made smaller on a CPU so `python train.py` learns in minutes there."""
+    if jax.default_backend() == "cpu":
+        return sac.SACConfig(batch_size=256, updates_per_step=4, min_replay_size=5_000)
+    return sac.SACConfig()
+
+
+def sac_config(
+    pipeline: str,
+    reward: str,
+    preset: Literal["default", "paper"] = "default",
+    **overrides: Any,
+) -> sac.SACConfig:
+    """The SAC settings of a run of `pipeline` with `reward`.
+
+    The preset (`default_sac_config()` or `SACConfig.paper()`), with these measured defaults
+    unless `overrides` sets the field (None values count as not set):
+
+    - a sparse reward: `init_alpha` 0.01 and no entropy backup (its reward of 1 per success is
+      100x smaller than the continuous bonus; at 0.2 the entropy term outweighs it for the whole
+      run, and the bonus lost by ending an episode outweighs the reward);
+    - `bc_weight` > 0: `target_entropy` -18 (cloning holds the entropy under SAC's usual -6, and
+      against that target alpha climbs until the run collapses);
+    - a pipeline that stores frames: `buffer_size` at most 1e5 (a 64x64 two-camera frame is
+      24.6 kB: 2.5 GB).
+
+    Args:
+        pipeline, reward: as `TrainConfig.pipeline` and `EnvConfig.reward`.
+        preset: "default" or "paper".
+        **overrides: `SACConfig` fields.
+    """
+    base = sac.SACConfig.paper() if preset == "paper" else default_sac_config()
+    given = {k: v for k, v in overrides.items() if v is not None}
+    defaults: dict[str, Any] = {}
+    if reward == "sparse":
+        defaults.update(init_alpha=SPARSE_INIT_ALPHA, backup_entropy=False)
+    if given.get("bc_weight"):
+        defaults["target_entropy"] = BC_TARGET_ENTROPY
+    if "pixels" in get_pipeline(pipeline).obs_keys:
+        # The detector pipelines render too, but store 8 or 11 floats a step: the preset's.
+        defaults["buffer_size"] = min(base.buffer_size, PIXEL_BUFFER_SIZE)
+    return dataclasses.replace(base, **{**defaults, **given})
+
+
+def resolve_backend(name: str) -> str:
+    """`auto`: the Pallas (Triton) kernel on a GPU, else the JAX caster; both draw the same."""
+    if name == "auto":
+        return "pallas" if jax.default_backend() == "gpu" else "jax"
+    if name == "pallas" and jax.default_backend() != "gpu":
+        raise ValueError("--render-backend pallas needs a GPU (it is a Triton kernel); use jax")
+    return name
+
+
+def configs_to_json(trainer: training.Trainer) -> dict[str, Any]:
+    """The run's configs as saved beside every checkpoint (and as `config.json`)."""
+    return {
+        "version": CONFIG_VERSION,
+        "train": dataclasses.asdict(trainer.config),
+        "env": dataclasses.asdict(trainer.env_config),
+        "sac": dataclasses.asdict(trainer.sac_config),
+        "curl": dataclasses.asdict(trainer.curl_config),
+    }
+
+
+def trainer_from_json(config: dict[str, Any], run_dir: Path) -> training.Trainer:
+    """Rebuild the frozen configs of the run saved in `run_dir` (JSON lists back to tuples), and
+    load its detector (a relative `detector` path is inside `run_dir`)."""
+    if config.get("version") != CONFIG_VERSION:
+        raise checkpoint.CheckpointError(
+            f"checkpoint config version {config.get('version')!r} is not {CONFIG_VERSION}: it was "
+            "written by another version of mjx_reach; evaluate it with that version"
+        )
+    build = checkpoint.config_from_json
+    train_config = build(training.TrainConfig, config["train"])
+    return training.Trainer(
+        config=train_config,
+        env_config=build(EnvConfig, config["env"]),
+        sac_config=build(sac.SACConfig, config["sac"]),
+        # Runs saved before CURL existed carry no "curl" entry: the default is what they used.
+        curl_config=build(curl.CurlConfig, config.get("curl", {})),
+        detector=load_detector(train_config, run_dir),
+    )
+
+
+def load_detector(config: training.TrainConfig, base: Path = Path()) -> Detector | None:
+    """The frozen detector of the boxes and pixel pipelines, from `base / config.detector`
+    (CheckpointError if unusable)."""
+    if get_pipeline(config.pipeline).detector_mode is None:
+        return None
+    return load_saved_detector(base / config.detector)
+
+
+def keep_detector_copy(trainer: training.Trainer, logdir: Path) -> training.Trainer:
+    """Save the trainer's (already loaded) detector into `logdir` and point its config there."""
+    if trainer.detector is None:
+        return trainer
+    det, source = trainer.detector, trainer.config.detector
+    save_detector(logdir / RUN_DETECTOR, det, copied_from=source)
+    config = dataclasses.replace(trainer.config, detector=RUN_DETECTOR)
+    return dataclasses.replace(trainer, config=config)
