@@ -209,7 +209,7 @@ def train(args: TrainArgs) -> None:
             detector=runs.load_detector(train_config),
         )
     # Traced under the mesh, so the per-env parts that XLA cannot split by itself (the Pallas
-    # renderer's custom call) run one shard per device (`env.per_env_shard`).
+    # renderer's custom call) run one shard per device (`sharding.per_env_shard`).
     with jax.set_mesh(mesh):
         run(args, mesh, fresh)
 

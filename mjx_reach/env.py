@@ -28,9 +28,8 @@ from flax import struct
 from mujoco import mjx
 
 from mjx_reach import render, renderers
+from mjx_reach.sharding import per_env_shard
 
-ENV_AXIS = "envs"
-"""Mesh axis the envs are split over in a multi-device run (`sharding.py`)."""
 ARM_JOINTS = ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3")
 CAMERAS = ("front", "wrist")
 DETECTOR_CAMERA = "front"
@@ -411,22 +410,3 @@ class VecReachEnv:
         if self.env.config.render_backend != "warp":  # Warp is built for all envs at once
             draw = per_env_shard(draw)
         return state.replace(obs={**state.obs, "pixels": draw(state.data)})
-
-
-def per_env_shard(fn: Callable[[Any], Any]) -> Callable[[Any], Any]:
-    """`fn` of a batch (every leaf's axis 0 is the envs), run by each device on its own envs
-    when traced under a mesh (`jax.set_mesh`) that splits axis `envs`, else called as is.
-
-    The compiler partitions plain JAX ops by itself, but not a custom call such as the Pallas
-    renderer's Triton kernel: without this it would gather every env's poses onto every device
-    and render the whole batch there.
-    """
-
-    def run(batch: Any) -> Any:
-        mesh = jax.sharding.get_abstract_mesh()
-        if mesh.empty or mesh.shape.get(ENV_AXIS, 1) == 1:
-            return fn(batch)
-        spec = jax.sharding.PartitionSpec(ENV_AXIS)
-        return jax.shard_map(fn, in_specs=spec, out_specs=spec)(batch)
-
-    return run

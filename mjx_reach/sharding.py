@@ -1,9 +1,11 @@
 """Data-parallel layout of a `TrainState` over several devices: one mesh axis, `envs`.
 
-The envs are split across devices; the learner's params are replicated. With the layout fixed
-on the state (`shard_train_state`) and on the jitted epoch's inputs and outputs
-(`train_state_shardings`), XLA's SPMD partitioner turns the single-device epoch into a
-data-parallel one; `training.py` only takes the batch's sharding (below):
+The envs are split across devices; the learner's params are replicated. With the layout fixed on
+the jitted epoch's inputs and outputs (`train_state_shardings`), XLA's SPMD partitioner turns the
+single-device epoch into a data-parallel one; `training.py` only takes the batch's sharding
+(below), and the env takes `per_env_shard` for the one part XLA cannot split by itself. This
+module knows a `TrainState` only by its fields (`env`, `buffer`, `demo_buffer`), so it sits below
+`training.py` and `env.py`:
 
 - env states (every leaf `(E, ...)`, per-env reset keys included) are split along axis 0, so each
   device steps `E / num_devices` envs;
@@ -23,7 +25,7 @@ N devices matches one on a single device up to float reduction order.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any, TypeVar
 
 import jax
@@ -31,10 +33,10 @@ import numpy as np
 from jax.sharding import AxisType, Mesh, NamedSharding, PartitionSpec
 
 from mjx_reach import replay
-from mjx_reach.env import ENV_AXIS
-from mjx_reach.training import TrainState
 
 T = TypeVar("T")
+ENV_AXIS = "envs"
+"""Mesh axis the envs are split over in a multi-device run."""
 
 
 def make_mesh(num_devices: int | None = None, devices: Sequence[jax.Device] | None = None) -> Mesh:
@@ -96,8 +98,8 @@ def batch_sharding(mesh: Mesh) -> NamedSharding:
     return NamedSharding(mesh, PartitionSpec(None, ENV_AXIS))
 
 
-def train_state_shardings(state: TrainState, mesh: Mesh, num_envs: int) -> TrainState:
-    """The layout of `state` on `mesh`: a `TrainState` pytree of `NamedSharding` leaves.
+def train_state_shardings(state: T, mesh: Mesh, num_envs: int) -> T:
+    """The layout of a `training.TrainState` on `mesh`: its pytree of `NamedSharding` leaves.
 
     For `jax.jit(..., in_shardings=(s,), out_shardings=(s, replicated(mesh)))` of the epoch,
     `out_shardings=s` of `Trainer.init`, `device_put` and checkpoint restore targets.
@@ -144,11 +146,6 @@ def train_state_shardings(state: TrainState, mesh: Mesh, num_envs: int) -> Train
     )
 
 
-def shard_train_state(state: TrainState, mesh: Mesh, num_envs: int) -> TrainState:
-    """`state` placed on `mesh`: envs split over the devices, the rest replicated."""
-    return jax.device_put(state, train_state_shardings(state, mesh, num_envs))
-
-
 def with_shardings(abstract: T, shardings: T) -> T:
     """`abstract` (`jax.ShapeDtypeStruct` leaves) carrying `shardings`: a restore target.
 
@@ -158,3 +155,22 @@ def with_shardings(abstract: T, shardings: T) -> T:
     return jax.tree.map(
         lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), abstract, shardings
     )
+
+
+def per_env_shard(fn: Callable[[Any], Any]) -> Callable[[Any], Any]:
+    """`fn` of a batch (every leaf's axis 0 is the envs), run by each device on its own envs
+    when traced under a mesh (`jax.set_mesh`) that splits axis `envs`, else called as is.
+
+    The compiler partitions plain JAX ops by itself, but not a custom call such as the Pallas
+    renderer's Triton kernel: without this it would gather every env's poses onto every device
+    and render the whole batch there.
+    """
+
+    def run(batch: Any) -> Any:
+        mesh = jax.sharding.get_abstract_mesh()
+        if mesh.empty or mesh.shape.get(ENV_AXIS, 1) == 1:
+            return fn(batch)
+        spec = jax.sharding.PartitionSpec(ENV_AXIS)
+        return jax.shard_map(fn, in_specs=spec, out_specs=spec)(batch)
+
+    return run

@@ -153,7 +153,7 @@ SCRIPT = textwrap.dedent(
         report[name]["compiles"] = len(compiles) - before
         report[name]["finite"] = all(bool(np.isfinite(m)) for m in jax.device_get(metrics).values())
 
-    # Rendering runs per device on its own envs under the mesh (`env.per_env_shard`), the same
+    # Rendering runs per device on its own envs under the mesh (`sharding.per_env_shard`), the same
     # frames as on one device.
     vec = VecReachEnv(ReachEnv(EnvConfig(render=True, image_size=16)), NUM_ENVS)
     plain = jax.jit(vec.reset)(key).obs["pixels"]
