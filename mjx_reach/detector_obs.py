@@ -22,6 +22,7 @@ from __future__ import annotations
 
 from typing import Literal
 
+import chex
 import jax
 import jax.numpy as jnp
 
@@ -51,6 +52,9 @@ def push_distances(
       new_episode: (E,) bool, this state starts an episode: the FIFO restarts, filled with the
         measurement if pushed, else zeros.
     """
+    # Checked at trace time: a mismatch would broadcast silently in the `where`s below.
+    chex.assert_shape(history, (distance.shape[0], HISTORY))
+    chex.assert_equal_shape([distance, push, new_episode])
     shifted = jnp.concatenate([history[:, 1:], distance[:, None]], axis=1)
     stepped = jnp.where(push[:, None], shifted, history)
     first = jnp.broadcast_to(jnp.where(push, distance, 0.0)[:, None], history.shape)

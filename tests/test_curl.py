@@ -12,6 +12,7 @@ import functools
 from collections.abc import Callable
 from typing import Any
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -195,8 +196,9 @@ def test_ema_update_moves_the_key_encoder_by_exactly_tau():
     online = {"a": jax.random.normal(k1, (4, 3)), "b": {"c": jnp.arange(5.0)}}
     target = {"a": jax.random.normal(k2, (4, 3)), "b": {"c": jnp.zeros(5)}}
     new = curl.ema_update(online, target, 0.05)
-    for o, t, n in zip(_leaves(online), _leaves(target), _leaves(new), strict=True):
-        np.testing.assert_allclose(n - t, 0.05 * (o - t), rtol=1e-6, atol=1e-7)
+    moved = jax.tree.map(lambda n, t: n - t, new, target)
+    step = jax.tree.map(lambda o, t: 0.05 * (o - t), online, target)
+    chex.assert_trees_all_close(moved, step, rtol=1e-6, atol=1e-7)
 
 
 # --- SAC + CURL on a synthetic batch -------------------------------------------------------------
@@ -268,10 +270,9 @@ def test_contrastive_step_alone_moves_key_encoder_by_tau(agent_and_curl):
     new_agent, new_state, _ = _contrastive_step(agent, state, query, key)
     online = curl.query_params(new_agent)
     tau = CURL_CONFIG.key_tau
-    for o, t, n in zip(
-        _leaves(online), _leaves(state.key_params), _leaves(new_state.key_params), strict=True
-    ):
-        np.testing.assert_allclose(n - t, tau * (o - t), rtol=1e-5, atol=1e-7)
+    moved = jax.tree.map(lambda n, t: n - t, new_state.key_params, state.key_params)
+    step = jax.tree.map(lambda o, t: tau * (o - t), online, state.key_params)
+    chex.assert_trees_all_close(moved, step, rtol=1e-5, atol=1e-7)
     # Only the pixel part of the critic moved; its Q heads are the critic loss's alone.
     assert _trees_equal(new_agent.critic_params["qs"], agent.critic_params["qs"])
 

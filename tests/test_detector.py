@@ -4,6 +4,7 @@ from the segmentation against the pinhole projection, overfitting one batch, che
 import dataclasses
 import json
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -231,8 +232,7 @@ def test_checkpoint_round_trip(overfit, tmp_path):
     save_detector(out, Detector(TINY.model, state.params, TINY.inference), 150)
     loaded = load_detector(out)
     assert (loaded.model, loaded.inference) == (TINY.model, TINY.inference)
-    for a, b in zip(jax.tree.leaves(loaded.params), jax.tree.leaves(state.params), strict=True):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    chex.assert_trees_all_equal(loaded.params, state.params)
 
 
 def test_cli_train_saves_and_reports(tmp_path, capsys):

@@ -43,6 +43,9 @@ def test_push_distances_skips_misses_and_restarts_episodes():
     np.testing.assert_array_equal(out[1], [1, 2, 3, 4, 5])  # a miss pushes nothing
     np.testing.assert_array_equal(out[2], [7] * HISTORY)  # new episode: filled with the first
     np.testing.assert_array_equal(out[3], [0] * HISTORY)  # new episode, first detection missed
+    # A per-env flag of the wrong length is refused, not broadcast.
+    with pytest.raises(AssertionError, match="shape"):
+        detector_obs.push_distances(history, distance, push[:1], new_episode)
 
 
 class FakeDetect:

@@ -6,6 +6,7 @@ module and shared.
 
 from __future__ import annotations
 
+import chex
 import jax
 import mujoco
 import numpy as np
@@ -85,7 +86,7 @@ def test_trajectory_layout(env, result):
 
 def test_deterministic_for_a_key(run, result, traced):
     final, traj = run(jax.random.key(0))
-    jax.tree.map(np.testing.assert_array_equal, traj, result[1])
+    chex.assert_trees_all_equal(traj, result[1])
     np.testing.assert_array_equal(final.data.qpos, result[0].data.qpos)
     # Each env gets its own key: no two first targets coincide.
     targets = np.asarray(traj.obs["target"][0])

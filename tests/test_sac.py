@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import chex
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -263,11 +264,7 @@ def test_target_moves_by_exactly_tau(state, batch):
         new_state.critic_params,
         state.target_critic_params,
     )
-    jax.tree.map(
-        lambda got, want: np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-7),
-        new_state.target_critic_params,
-        expected,
-    )
+    chex.assert_trees_all_close(new_state.target_critic_params, expected, rtol=1e-6, atol=1e-7)
     moved = jax.tree.map(
         lambda a, b: float(jnp.abs(a - b).max()),
         new_state.target_critic_params,
@@ -299,7 +296,7 @@ def test_update_scans_and_compiles_once(state, monkeypatch):
     for name in ("critic_loss", "actor_loss", "alpha_loss", "alpha", "entropy", "q_mean"):
         assert f"train/{name}" in metrics
         assert metrics[f"train/{name}"].shape == ()
-    assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves((s, metrics)))
+    chex.assert_tree_all_finite((s, metrics))
     # A state from a separate `init` (e.g. restored from a checkpoint) reuses the compiled step.
     fresh = _init(jax.random.key(99), _obs(jax.random.key(1), (B,)), A, CFG)
     assert jax.tree.structure(fresh) == jax.tree.structure(s)
@@ -356,9 +353,7 @@ def test_shared_encoder_is_the_critics(batch):
     )
     assert "encoder" in s.actor_params and "encoder" in s.critic_params
     s2, _ = _gradient_step(s, batch, jax.random.key(1))
-    jax.tree.map(
-        np.testing.assert_array_equal, s2.actor_params["encoder"], s2.critic_params["encoder"]
-    )
+    chex.assert_trees_all_equal(s2.actor_params["encoder"], s2.critic_params["encoder"])
     changed = jax.tree.map(
         lambda a, b: float(jnp.abs(a - b).max()),
         s2.critic_params["encoder"],
