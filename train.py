@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -206,11 +207,36 @@ def check_finite(metrics: dict[str, float], epoch: int, saver: checkpoint.Checkp
         )
 
 
-def train(args: TrainArgs) -> None:
+RESUME_FLAGS = frozenset(
+    ("resume", "logdir", "overwrite", "episodes", "devices", "distributed", "checkpoint_every",
+     "keep_checkpoints", "compile_cache")
+)  # fmt: skip
+"""The flags that apply to a resumed run; the others are fixed by its saved config."""
+
+
+def given_flags(argv: list[str]) -> frozenset[str]:
+    """The `TrainArgs` fields named on the command line (`--num-envs 4`, `--num-envs=4`,
+    `--curl.encoder ...`). The `--no-...` forms of the boolean flags are left out: they all
+    apply to a resumed run."""
+    names = {f.name for f in dataclasses.fields(TrainArgs)}
+    flags = (a[2:].split("=")[0].split(".")[0] for a in argv if a.startswith("--"))
+    return frozenset(f.replace("-", "_") for f in flags) & names
+
+
+def train(args: TrainArgs, given: frozenset[str] = frozenset()) -> None:
+    """Train a new run of `args`, or resume one; `given` names the flags the user passed."""
     if args.distributed:  # before anything else touches a JAX backend
         jax.distributed.initialize()
     if args.resume and args.logdir is None:
         raise ValueError("--resume needs --logdir: the run directory to continue")
+    if args.resume and given - RESUME_FLAGS:
+        flags = ", ".join(f"--{n.replace('_', '-')}" for n in sorted(given - RESUME_FLAGS))
+        raise ValueError(
+            f"--resume continues the run in {args.logdir} with the config it was saved with, so "
+            f"{flags} would not apply. Fix: drop them (a resumed run takes --episodes, --devices, "
+            "--checkpoint-every, --keep-checkpoints and --no-compile-cache), or start a new run "
+            "in another --logdir."
+        )
     if args.compile_cache:
         compilation.enable_cache()
     # Check every flag before touching the disk: a rejected command must neither create a run
@@ -278,7 +304,15 @@ def run(args: TrainArgs, mesh: jax.sharding.Mesh, fresh: training.Trainer | None
         # Read straight into this run's layout, whatever device count saved it.
         abstract = sharding.with_shardings(checkpoint.abstract_state(shapes), layout)
         state, _, epoch = checkpoint.restore(ckpt_dir, abstract)
-        print(f"resumed from epoch {epoch}: {int(state.stats.finished)} episodes done")
+        done = int(state.stats.finished)
+        if done >= cfg.episodes:
+            print(
+                f"the run in {logdir} is finished: {done} episodes, its target {cfg.episodes}. "
+                f"To train it longer: python train.py --resume --logdir {logdir} --episodes N "
+                f"(N > {done})"
+            )
+            return
+        print(f"resumed from epoch {epoch}: {done} episodes done")
     else:
         if cfg.demos:
             print(f"recording {cfg.demo_envs} expert demos ...")
@@ -397,13 +431,19 @@ def evaluate(args: EvalArgs) -> None:
         print(f"wrote {path}: front | wrist cameras of one episode")
 
 
+DEBUG_VARIABLE = "MJX_REACH_DEBUG"
+"""Set (to anything) to see the traceback of a user error instead of its one line."""
+
+
 def main(argv: list[str]) -> int:
     try:
         if argv[:1] == ["eval"]:
             evaluate(tyro.cli(EvalArgs, args=argv[1:], prog="train.py eval"))
         else:
-            train(tyro.cli(TrainArgs, args=argv, prog="train.py"))
+            train(tyro.cli(TrainArgs, args=argv, prog="train.py"), given_flags(argv))
     except (ValueError, FileExistsError, FloatingPointError, checkpoint.CheckpointError) as e:
+        if os.environ.get(DEBUG_VARIABLE):
+            raise
         print(f"error: {e}", file=sys.stderr)
         return 2
     return 0

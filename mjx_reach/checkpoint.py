@@ -36,6 +36,7 @@ import json
 import logging
 import math
 import os
+import sys
 import typing
 from collections.abc import Mapping
 from pathlib import Path
@@ -286,10 +287,36 @@ class _ReadOnlyNoticeFilter(logging.Filter):
 _READ_ONLY_FILTER = _ReadOnlyNoticeFilter()
 
 
+def _is_aborted_read_leftover(unraisable: Any) -> bool:
+    """What a failed Orbax read leaves behind in `sys.unraisablehook`, after the read itself has
+    raised (and been reported as one CheckpointError): the callbacks of its TensorStore reads
+    finding the asyncio loop closed, and its read coroutines dropped with their error."""
+    exc, obj = unraisable.exc_value, unraisable.object
+    if isinstance(exc, RuntimeError) and str(exc) == "Event loop is closed":
+        return True
+    return getattr(obj, "__qualname__", None) == "_read_array_index_and_device_put"
+
+
+def _drop_aborted_read_leftovers() -> None:
+    """Install (once per hook in place) an unraisable hook that drops those leftovers, which
+    would print dozens of tracebacks after the one-line error, and passes on everything else."""
+    previous = sys.unraisablehook
+    if getattr(previous, "_drops_aborted_reads", False):
+        return
+
+    def hook(unraisable: Any) -> None:
+        if not _is_aborted_read_leftover(unraisable):
+            previous(unraisable)
+
+    hook._drops_aborted_reads = True  # type: ignore[attr-defined]
+    sys.unraisablehook = hook
+
+
 def _reader(path: Path) -> ocp.CheckpointManager:
     absl_logger = logging.getLogger("absl")
     if _READ_ONLY_FILTER not in absl_logger.filters:
         absl_logger.addFilter(_READ_ONLY_FILTER)
+    _drop_aborted_read_leftovers()
     # save_interval_steps=0: what read_only sets anyway, but Orbax warns when it has to.
     options = ocp.CheckpointManagerOptions(create=False, read_only=True, save_interval_steps=0)
     # Handlers named up front, so that `item_metadata` can read the state's tree before restoring.

@@ -65,6 +65,18 @@ def prepare_run_dir(logdir: PathLike, overwrite: bool = False, resume: bool = Fa
                 "or start a fresh run without resume (with overwrite=True to clear old logs)."
             )
         return path
+    try:
+        _prepare_fresh(path, overwrite)
+    except OSError as e:  # a folder that cannot be made or written (read-only, under /proc, ...)
+        raise RunDirError(
+            f"Cannot write the run directory {path} ({e.strerror or type(e).__name__}). Fix: "
+            "choose a logdir in a folder you can write to."
+        ) from e
+    return path
+
+
+def _prepare_fresh(path: Path, overwrite: bool) -> None:
+    """`prepare_run_dir` of a fresh run (`path` absolute)."""
     if path.exists() and not path.is_dir():
         raise RunDirError(f"logdir {path} exists and is not a directory: choose another logdir.")
     entries = (
@@ -85,7 +97,6 @@ def prepare_run_dir(logdir: PathLike, overwrite: bool = False, resume: bool = Fa
                 child.unlink()
     path.mkdir(parents=True, exist_ok=True)
     (path / RUN_MARKER).touch()
-    return path
 
 
 def _refuse_to_clear(path: Path, entries: list[str]) -> None:

@@ -22,6 +22,7 @@ from typing import Literal
 
 import jax
 import jax.numpy as jnp
+import optax
 from flax import struct
 
 from mjx_reach import curl, expert, replay, sac
@@ -317,6 +318,10 @@ class Trainer:
                     "episodes": state.stats.finished,
                     "env_steps": state.env_steps * cfg.num_envs,
                     "train/buffer_transitions": replay.num_valid(state.buffer),
+                    # Not finite as soon as one parameter is: the host stops the run on it.
+                    "train/param_norm": optax.tree.norm(
+                        (state.agent.actor_params, state.agent.critic_params)
+                    ),
                 }
             )
             return state, metrics

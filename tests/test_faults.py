@@ -1,0 +1,218 @@
+"""Faults a run must survive with one clear line, or exactly: corrupt checkpoints, a killed run,
+a finished run resumed, flags that contradict the saved run, an unwritable --logdir, NaNs.
+
+One tiny CLI run (2 envs, 4 epochs of 50 steps, a checkpoint per epoch) is shared; copies of it
+are damaged. The corrupt-checkpoint cases run `train.py` in a subprocess, where the asyncio
+leftovers of an aborted Orbax read would print their tracebacks; the rest run in-process.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from test_cli import ROOT, assert_user_error, cli, train
+
+from mjx_reach import checkpoint, runs, training
+
+TINY = [
+    "--num-envs", "2",
+    "--episodes", "4",
+    "--steps-per-epoch", "50",
+    "--batch-size", "8",
+    "--updates-per-step", "1",
+    "--checkpoint-every", "1",
+    "--keep-checkpoints", "5",
+]  # fmt: skip
+
+
+@pytest.fixture(autouse=True)
+def _in_tmp_path(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory) -> Path:
+    """A finished tiny CLI run of 4 episodes (2 envs, epochs of 50 steps), a checkpoint each
+    epoch, all kept."""
+    logdir = tmp_path_factory.mktemp("faults") / "run"
+    assert train.main([*TINY, "--logdir", str(logdir)]) == 0
+    return logdir
+
+
+def _steps(run: Path) -> list[int]:
+    return sorted(int(p.name) for p in checkpoint.checkpoint_dir(run).iterdir() if p.name.isdigit())
+
+
+def _copy(run: Path, dest: Path) -> tuple[Path, Path]:
+    """A copy of `run` and the state folder of its latest checkpoint."""
+    shutil.copytree(run, dest)
+    return dest, checkpoint.checkpoint_dir(dest) / str(_steps(dest)[-1]) / "state"
+
+
+def _halve(path: Path) -> None:
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+
+
+def _halve_data(state: Path) -> None:
+    for path in state.rglob("*"):
+        if path.is_file() and path.parent.name == "d":
+            _halve(path)
+
+
+def _scramble_manifest(state: Path) -> None:
+    manifest = state / "manifest.ocdbt"
+    manifest.write_bytes(np.random.default_rng(0).bytes(manifest.stat().st_size))
+
+
+def _train_py(*argv: str, timeout: float = 600) -> subprocess.CompletedProcess:
+    env = {k: v for k, v in os.environ.items() if k != train.DEBUG_VARIABLE}
+    return subprocess.run(
+        [sys.executable, str(ROOT / "train.py"), *map(str, argv)],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+
+
+@pytest.mark.parametrize(
+    ("damage", "command"),
+    [
+        pytest.param(_halve_data, "eval", id="data-files-halved-eval"),
+        pytest.param(_scramble_manifest, "resume", id="random-manifest-resume"),
+        pytest.param(
+            lambda state: shutil.rmtree(state / "ocdbt.process_0"), "eval", id="no-ocdbt-eval"
+        ),
+    ],
+)
+def test_corrupt_checkpoint_is_one_line_and_left_as_it_was(tiny_run, tmp_path, damage, command):
+    run, state = _copy(tiny_run, tmp_path / "run")
+    damage(state)
+    before = {p: p.read_bytes() for p in run.rglob("*") if p.is_file()}
+    if command == "eval":
+        result = _train_py("eval", "--checkpoint", run, "--episodes", "2")
+    else:
+        result = _train_py("--resume", "--logdir", run)
+
+    assert result.returncode == 2, result.stderr[-2000:]
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1, result.stderr[-2000:]
+    previous = _steps(run)[-2]  # the way back the message names
+    assert_user_error(2, result.stderr, "corrupt", str(state.parent), f"step={previous}")
+    # Nothing was written or deleted: the damaged checkpoint and the good ones are as they were.
+    after = {p: p.read_bytes() for p in run.rglob("*") if p.is_file()}
+    changed = [p for p in before if after.get(p) != before[p]]
+    assert not changed and set(after) == set(before), changed
+
+
+def _final_state(run: Path) -> training.TrainState:
+    ckpt = checkpoint.checkpoint_dir(run)
+    trainer = runs.trainer_from_json(checkpoint.load_config(ckpt), run)
+    abstract = checkpoint.abstract_state(jax.eval_shape(trainer.init, jax.random.key(0)))
+    state, _, step = checkpoint.restore(ckpt, abstract)
+    assert step == _steps(run)[-1]
+    return state
+
+
+def _raw(tree):
+    """Typed PRNG keys as their key data, so the comparison is of every bit."""
+    is_key = lambda x: jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)  # noqa: E731
+    return jax.tree.map(lambda x: jax.random.key_data(x) if is_key(x) else x, tree)
+
+
+def test_killed_run_resumes_to_the_uninterrupted_state(capsys, tiny_run, tmp_path):
+    logdir = tmp_path / "killed"
+    first = checkpoint.checkpoint_dir(logdir) / "1"
+    proc = subprocess.Popen(
+        [sys.executable, str(ROOT / "train.py"), *TINY, "--logdir", str(logdir)],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        while not first.is_dir() and proc.poll() is None:
+            time.sleep(0.01)
+        proc.send_signal(signal.SIGKILL)  # at once after the first checkpoint
+    finally:
+        proc.wait(timeout=600)
+    assert first.is_dir()
+
+    code, out, err = cli(capsys, "--resume", "--logdir", logdir)
+
+    assert code == 0, err
+    chex.assert_trees_all_equal(_raw(_final_state(logdir)), _raw(_final_state(tiny_run)))
+
+
+def test_resuming_a_finished_run_says_so(capsys, tiny_run, tmp_path):
+    run, _ = _copy(tiny_run, tmp_path / "run")
+    code, out, err = cli(capsys, "--resume", "--logdir", run)
+    assert code == 0, err
+    assert "is finished" in out and "--episodes N" in out and "Traceback" not in err
+    assert _steps(run) == _steps(tiny_run)  # nothing saved
+
+
+@pytest.mark.parametrize(
+    ("flags", "named"),
+    [
+        (["--pipeline", "image"], ["--pipeline"]),
+        (["--num-envs=4", "--backup-entropy", "False"], ["--num-envs", "--backup-entropy"]),
+        (["--curl.encoder", "curl"], ["--curl"]),
+    ],
+)
+def test_resume_refuses_flags_that_would_not_apply(capsys, tiny_run, flags, named):
+    code, _, err = cli(capsys, "--resume", "--logdir", tiny_run, *flags)
+    assert_user_error(code, err, "--resume", *named)
+
+
+@pytest.mark.parametrize(
+    "where", [lambda tmp: tmp / "a_file" / "run", lambda tmp: Path("/proc/mjx_reach/run")]
+)
+def test_unwritable_logdir_is_one_line(capsys, tmp_path, where):
+    (tmp_path / "a_file").write_text("not a folder")
+    logdir = where(tmp_path)
+    code, _, err = cli(capsys, *TINY, "--logdir", logdir)
+    assert_user_error(code, err, "Cannot write the run directory", str(logdir))
+
+
+def test_non_finite_parameters_stop_the_run_and_keep_the_last_good_checkpoint(
+    capsys, tmp_path, monkeypatch
+):
+    """A NaN injected into the actor's parameters at the start of epoch 2 (the losses stay 0:
+    the tiny run never updates, so only the parameter norm can see it)."""
+    make_epoch = training.Trainer.make_epoch
+
+    def poisoned(self, *args, **kwargs):
+        epoch = make_epoch(self, *args, **kwargs)
+
+        def run(state):
+            bad = state.env_steps >= self.config.steps_per_epoch
+            actor = jax.tree.map(lambda p: jnp.where(bad, jnp.nan, p), state.agent.actor_params)
+            return epoch(state.replace(agent=state.agent.replace(actor_params=actor)))
+
+        return run
+
+    monkeypatch.setattr(training.Trainer, "make_epoch", poisoned)
+    logdir = tmp_path / "nan"
+    code, _, err = cli(capsys, *TINY, "--logdir", logdir)
+
+    err = err[err.index("error: ") :]  # after the progress bar
+    assert_user_error(code, err, "epoch 2", "train/param_norm", "last good checkpoint is epoch 1")
+    ckpt = checkpoint.checkpoint_dir(logdir)
+    assert sorted(p.name for p in ckpt.iterdir()) == ["1"]  # the bad state never saved
+    config = checkpoint.load_config(ckpt)
+    trainer = runs.trainer_from_json(config, logdir)
+    abstract = checkpoint.abstract_state(jax.eval_shape(trainer.init, jax.random.key(0)))
+    state, _, _ = checkpoint.restore(ckpt, abstract)
+    chex.assert_tree_all_finite(state.agent.actor_params)
