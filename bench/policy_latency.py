@@ -30,8 +30,9 @@ def build(folder: Path) -> list[Path]:
     """The default state, curl and boxes actors (and detector), exported with fresh weights."""
     import jax
 
-    from mjx_reach import detector, export, sac
-    from mjx_reach.detector_obs import Detector
+    from mjx_reach import export, sac
+    from mjx_reach.detector.config import ModelConfig
+    from mjx_reach.detector.model import Detector, init_params
     from mjx_reach.env import EnvConfig
     from mjx_reach.pipelines import get_pipeline
 
@@ -42,8 +43,8 @@ def build(folder: Path) -> list[Path]:
         "curl": {"joints": joints, "pixels": np.zeros((1, 2, size, size, 3), np.uint8)},
         "boxes": {"joints": joints, "boxes": np.zeros((1, 5), np.float32)},
     }
-    det_config = detector.DetectorConfig(image_size=size)
-    init_detector = jax.jit(detector.init_params, static_argnums=0)
+    det_config = ModelConfig(image_size=size)
+    init_detector = jax.jit(init_params, static_argnums=0)
     trained = Detector(det_config, init_detector(det_config, key))
     init_agent = jax.jit(sac.init, static_argnums=(2, 3, 4))
     paths = []

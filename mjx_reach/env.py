@@ -32,12 +32,13 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
-from mjx_reach import render
+from mjx_reach import render, renderers
+from mjx_reach.sharding import per_env_shard
 
-ENV_AXIS = "envs"
-"""Mesh axis the envs are split over in a multi-device run (`sharding.py`)."""
 ARM_JOINTS = ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3")
 CAMERAS = ("front", "wrist")
+DETECTOR_CAMERA = "front"
+"""The camera the detector reads (and whose ray the `pixel` pipeline's demos sweep)."""
 # Joint velocity limits of the UR3 (rad/s): 180 deg/s for the big joints, 360 deg/s for wrists.
 VELOCITY_LIMITS = (np.pi, np.pi, np.pi, 2 * np.pi, 2 * np.pi, 2 * np.pi)
 
@@ -463,7 +464,7 @@ class VecReachEnv:
         self.num_envs = num_envs
         cfg = env.config
         self._render = (
-            render.make_batch_renderer(
+            renderers.make_batch_renderer(
                 env.mj_model,
                 cfg.image_size,
                 cfg.image_size,
@@ -497,22 +498,3 @@ class VecReachEnv:
         if self.env.config.render_backend != "warp":  # Warp is built for all envs at once
             draw = per_env_shard(draw)
         return state.replace(obs={**state.obs, **self.env.pixel_obs(draw(state.data))})
-
-
-def per_env_shard(fn: Callable[[Any], Any]) -> Callable[[Any], Any]:
-    """`fn` of a batch (every leaf's axis 0 is the envs), run by each device on its own envs
-    when traced under a mesh (`jax.set_mesh`) that splits axis `envs`, else called as is.
-
-    The compiler partitions plain JAX ops by itself, but not a custom call such as the Pallas
-    renderer's Triton kernel: without this it would gather every env's poses onto every device
-    and render the whole batch there.
-    """
-
-    def run(batch: Any) -> Any:
-        mesh = jax.sharding.get_abstract_mesh()
-        if mesh.empty or mesh.shape.get(ENV_AXIS, 1) == 1:
-            return fn(batch)
-        spec = jax.sharding.PartitionSpec(ENV_AXIS)
-        return jax.shard_map(fn, in_specs=spec, out_specs=spec)(batch)
-
-    return run

@@ -10,7 +10,7 @@ under plain names, not Flax's, so the reader needs nothing of this project but N
     actor/hidden{i}/{kernel,bias}    the actor MLP (ReLU; actor/norm{i}/... before it if used)
     actor/mean/{kernel,bias}         the pre-tanh mean: the greedy action is tanh(mean)
     detector/stem/..., detector/stage{s}_block{b}/{depthwise,pointwise}/...,
-    detector/cls{l}/..., detector/loc{l}/...   the SSD-lite (`detector.SSDLite`), same names
+    detector/cls{l}/..., detector/loc{l}/...   the SSD-lite (`detector.model.SSDLite`), same names
     detector/priors                  (P, 4) default boxes (cx, cy, w, h) in [0, 1]
 
 and `meta`, one JSON string: the pipeline, the observation layout (keys, shapes, units), every
@@ -33,9 +33,18 @@ import flax.linen as nn
 import jax
 import numpy as np
 
-from mjx_reach import checkpoint, detector, networks, sac, training
-from mjx_reach.detector_obs import DETECT_EVERY, HISTORY, OBS_KEY, Detector
-from mjx_reach.env import ARM_JOINTS, CAMERAS, VELOCITY_LIMITS, EnvConfig, load_model
+from mjx_reach import checkpoint, networks, sac, training
+from mjx_reach.detector.boxes import default_boxes
+from mjx_reach.detector.model import Detector
+from mjx_reach.detector_obs import DETECT_EVERY, HISTORY, OBS_KEY
+from mjx_reach.env import (
+    ARM_JOINTS,
+    CAMERAS,
+    DETECTOR_CAMERA,
+    VELOCITY_LIMITS,
+    EnvConfig,
+    load_model,
+)
 from mjx_reach.pipelines import Pipeline
 from mjx_reach.policy import FORMAT, VERSION  # the reader's: one definition of the format
 
@@ -246,8 +255,9 @@ def _cameras(image_size: int) -> dict[str, Any]:
 
 
 def _detector(mode: str, trained: Detector) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
-    """The SSD-lite's layers (names as `detector.SSDLite`'s) and what its pipeline remembers."""
-    cfg, params = trained.config, jax.device_get(trained.params)
+    """The SSD-lite's layers (names as `detector.model.SSDLite`'s) and what its pipeline
+    remembers."""
+    cfg, params = trained.model, jax.device_get(trained.params)
     arrays = _layer("detector/stem", params["stem"])
     # `SSDLite`: the first block of every stage after the first downsamples.
     stages = [[2 if s > 0 and b == 0 else 1 for b in range(n)] for s, n in enumerate(cfg.blocks)]
@@ -256,16 +266,16 @@ def _detector(mode: str, trained: Detector) -> tuple[dict[str, Any], dict[str, n
     for name in blocks + heads:
         for part in ("depthwise", "pointwise"):
             arrays.update(_layer(f"detector/{name}/{part}", params[name][part]))
-    arrays["detector/priors"] = detector.default_boxes(cfg)
+    arrays["detector/priors"] = default_boxes(cfg)
     meta = {
         "mode": mode,
         "obs_key": OBS_KEY[mode],
-        "camera": detector.CAMERA,
+        "camera": DETECTOR_CAMERA,
         "image_size": cfg.image_size,
         "stem_stride": 2,
         "stage_strides": stages,
         "variances": list(cfg.variances),
-        "score_threshold": cfg.score_threshold,
+        "score_threshold": trained.inference.score_threshold,
         "every": DETECT_EVERY,
         "history": HISTORY,
     }

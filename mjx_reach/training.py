@@ -22,11 +22,13 @@ from typing import Literal
 
 import jax
 import jax.numpy as jnp
+import optax
 from flax import struct
 
 from mjx_reach import curl, expert, replay, sac
-from mjx_reach.detector import TRAIN_HINT
-from mjx_reach.detector_obs import Detector, DetectorObsEnv
+from mjx_reach.detector.model import Detector
+from mjx_reach.detector.saved import TRAIN_HINT
+from mjx_reach.detector_obs import DetectorObsEnv
 from mjx_reach.env import EnvConfig, ReachEnv, State, VecReachEnv
 from mjx_reach.pipelines import Pipeline, get_pipeline
 
@@ -154,10 +156,20 @@ class Trainer:
     `config.detector`), frozen; None for the others."""
 
     def __post_init__(self) -> None:
+        # The rules between the configs, here so that a run built in code meets them as the
+        # CLI's does (a bc_weight with prefill demos would clone nothing, silently).
+        bc, cfg = self.sac_config.bc_weight, self.config
+        if bc and (bc < 0 or cfg.demo_mode != "separate" or not cfg.demos):
+            raise ValueError(
+                f"--bc-weight {bc} (SACConfig.bc_weight) needs a value > 0 and demos in their own "
+                "buffer: pass --demos N --demo-mode separate (TrainConfig demos, demo_mode)"
+            )
+        if self.pipeline.contrastive:
+            self.curl_config.check_frames(self.env_config.image_size)
         if self.pipeline.detector_mode and self.detector is None:
             raise ValueError(
                 f"the {self.config.pipeline} pipeline needs its detector: load it from "
-                f"{self.config.detector} with `detector.load_detector`"
+                f"{self.config.detector} with `detector.saved.load_detector`"
             )
 
     @property
@@ -183,7 +195,6 @@ class Trainer:
         env_state = vec.reset(env_key)
         obs = _select(env_state.obs, pipe.obs_keys)
         if pipe.contrastive:
-            self.curl_config.check_frames(env.config.image_size)
             encoder = curl.make_encoder(self.curl_config)
         else:
             encoder = pipe.make_encoder()
@@ -307,6 +318,10 @@ class Trainer:
                     "episodes": state.stats.finished,
                     "env_steps": state.env_steps * cfg.num_envs,
                     "train/buffer_transitions": replay.num_valid(state.buffer),
+                    # Not finite as soon as one parameter is: the host stops the run on it.
+                    "train/param_norm": optax.tree.norm(
+                        (state.agent.actor_params, state.agent.critic_params)
+                    ),
                 }
             )
             return state, metrics

@@ -21,20 +21,23 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_cli import assert_user_error, cli, train
+from test_cli import assert_user_error, cli
 
 from mjx_reach import (
     checkpoint,
     curl,
-    detector,
     detector_obs,
     export,
     networks,
     policy,
+    runs,
     sac,
     training,
 )
-from mjx_reach.detector_obs import HEAD, Detector, DetectorObsEnv
+from mjx_reach.detector.boxes import corners_to_center
+from mjx_reach.detector.config import InferenceConfig, ModelConfig
+from mjx_reach.detector.model import Detector, init_params, make_detect
+from mjx_reach.detector_obs import HEAD, DetectorObsEnv
 from mjx_reach.env import VELOCITY_LIMITS, EnvConfig, ReachEnv, VecReachEnv
 from mjx_reach.pipelines import get_pipeline, make_image_encoder
 
@@ -43,7 +46,8 @@ FAST_COMPILE = {"xla_backend_optimization_level": 0}
 SIZE = 32
 STEPS = 12  # two episodes of 8 steps: readings pushed at steps 0 and 5, then a new episode
 ENV_CONFIG = EnvConfig(image_size=SIZE, episode_length=8, render=True)
-DET_CONFIG = detector.DetectorConfig(image_size=SIZE, width_mult=0.25, score_threshold=0.0)
+DET_MODEL = ModelConfig(image_size=SIZE, width_mult=0.25)
+DET_INFERENCE = InferenceConfig(score_threshold=0.0)
 SAC_CONFIG = sac.SACConfig(actor_hidden=(16, 16), critic_hidden=(16,))
 LIMITS = np.asarray(VELOCITY_LIMITS, np.float32)
 NO_JAX = ("jax", "jaxlib", "flax", "optax", "orbax", "mujoco")
@@ -63,9 +67,9 @@ def _perturb(tree, seed: int):
 
 @pytest.fixture(scope="module")
 def trained() -> Detector:
-    init = jax.jit(detector.init_params, static_argnums=0, compiler_options=FAST_COMPILE)
-    params = init(DET_CONFIG, jax.random.key(0))
-    return Detector(DET_CONFIG, _perturb(params, 1))
+    init = jax.jit(init_params, static_argnums=0, compiler_options=FAST_COMPILE)
+    params = init(DET_MODEL, jax.random.key(0))
+    return Detector(DET_MODEL, _perturb(params, 1), DET_INFERENCE)
 
 
 @pytest.fixture(scope="module")
@@ -187,8 +191,8 @@ def test_pixel_policy_matches_the_jax_actor(tmp_path, recorded, name, encoder, l
 def test_numpy_detector_matches_the_jax_detector(tmp_path, recorded, trained):
     obs, _, _ = recorded
     front = obs["pixels"][:, 0]
-    det = jax.jit(detector.make_detect(DET_CONFIG))(trained.params, front)
-    expected = np.asarray(detector.corners_to_center(det.best_box)[..., :2])  # (T, 2, 2)
+    det = jax.jit(make_detect(DET_MODEL, DET_INFERENCE))(trained.params, front)
+    expected = np.asarray(corners_to_center(det.best_box)[..., :2])  # (T, 2, 2)
     agent_obs = {"joints": obs["joints"], "ball_px": expected[:, 1]}
     agent = _agent(agent_obs, get_pipeline("pixel").make_encoder(), share_encoder=False)
     pi = policy.load(_export(tmp_path, agent, "pixel", trained))
@@ -196,7 +200,7 @@ def test_numpy_detector_matches_the_jax_detector(tmp_path, recorded, trained):
     for image, centres, score in zip(front, expected, np.asarray(det.best_score), strict=True):
         found, actual = pi.detect(image)
         np.testing.assert_allclose(actual, centres, rtol=0, atol=1e-5)
-        np.testing.assert_array_equal(found, score >= DET_CONFIG.score_threshold)
+        np.testing.assert_array_equal(found, score >= DET_INFERENCE.score_threshold)
     assert len(np.unique(expected[:, 1, 0])) > 1  # the ball box moves with the frames
 
 
@@ -207,8 +211,8 @@ def test_detector_policy_keeps_the_env_memory_and_matches_the_jax_actor(
     obs, new_episode, env = recorded
     key = detector_obs.OBS_KEY[mode]
     if mode == "pixel":  # the ball at each episode's first frame, held (detector_obs's rule)
-        det = jax.jit(detector.make_detect(DET_CONFIG))(trained.params, obs["pixels"][:, 0])
-        ball = np.asarray(detector.corners_to_center(det.best_box)[:, 1, :2])
+        det = jax.jit(make_detect(DET_MODEL, DET_INFERENCE))(trained.params, obs["pixels"][:, 0])
+        ball = np.asarray(corners_to_center(det.best_box)[:, 1, :2])
         start = np.maximum.accumulate(np.where(new_episode, np.arange(len(ball)), 0))
         obs = {**obs, key: ball[start]}
     agent_obs = {"joints": obs["joints"], key: obs[key]}
@@ -281,7 +285,7 @@ def saved_run(tmp_path_factory) -> tuple[Path, training.TrainState]:
     state = jax.jit(trainer.init, compiler_options=FAST_COMPILE)(jax.random.key(5))
     run = tmp_path_factory.mktemp("export") / "run"
     with checkpoint.CheckpointSaver(checkpoint.checkpoint_dir(run)) as saver:
-        saver.save(1, state, train.configs_to_json(trainer))
+        saver.save(1, state, runs.configs_to_json(trainer))
     return run, state
 
 

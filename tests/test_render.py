@@ -17,7 +17,7 @@ import pytest
 from mujoco import mjx
 from primitives_scene import PRIMITIVES_XML
 
-from mjx_reach import render
+from mjx_reach import render, renderers
 from mjx_reach.env import make_pose_sampler
 
 SIZE = 64  # the env's image size; the ball spans ~10-40 pixels of the front camera
@@ -102,7 +102,7 @@ def states(make_states):
 def traced_renderer(mj_model):
     """`jit(make_batch_renderer(...))` counting its traces: (fn, counter dict)."""
     counter = {"traces": 0}
-    batch_render = render.make_batch_renderer(mj_model, SIZE, SIZE, N_STATES, cameras=CAMERAS)
+    batch_render = renderers.make_batch_renderer(mj_model, SIZE, SIZE, N_STATES, cameras=CAMERAS)
 
     def counted(data):
         counter["traces"] += 1
@@ -233,7 +233,7 @@ def test_segmentation_matches_mujoco_renderer(mujoco_seg, frames):
 def test_warp_backend_agrees(mj_model, states, frames):
     """(c) MJX's Warp batch renderer gives the same segmentation on >= 98% of pixels."""
     try:
-        warp_render = render.make_batch_renderer(mj_model, SIZE, SIZE, N_STATES, backend="warp")
+        warp_render = renderers.make_batch_renderer(mj_model, SIZE, SIZE, N_STATES, backend="warp")
     except ImportError as e:
         pytest.skip(f"warp-lang is not installed ({e})")
     warp = jax.device_get(jax.jit(warp_render)(states))
@@ -253,9 +253,9 @@ def test_warp_backend_agrees(mj_model, states, frames):
 def test_warp_missing_gives_install_hint(mj_model, monkeypatch):
     monkeypatch.setitem(sys.modules, "warp", None)  # `import warp` raises ImportError
     with pytest.raises(ImportError, match=r'pip install -e "\.\[warp\]"'):
-        render.make_batch_renderer(mj_model, 8, 8, 2, backend="warp")
+        renderers.make_batch_renderer(mj_model, 8, 8, 2, backend="warp")
     with pytest.raises(ValueError, match="backend"):
-        render.make_batch_renderer(mj_model, 8, 8, 2, backend="opengl")
+        renderers.make_batch_renderer(mj_model, 8, 8, 2, backend="opengl")
 
 
 @pytest.mark.mujoco_gl
