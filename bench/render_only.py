@@ -77,11 +77,11 @@ def time_renderer(fn, out_of, template, poses, steps: int, repeats: int):
     return rate, num_envs * steps / min(times), compile_s
 
 
-def check_pallas(m, size, template, renderers) -> list[str]:
+def check_pallas(m, size, template, pallas) -> list[str]:
     """Pallas frames against the JAX caster's on this device, one line per renderer."""
     ref = jax.device_get(jax.jit(renderers.make_batch_renderer(m, size, size, 1))(template))
     lines = []
-    for name, pr in renderers.items():
+    for name, pr in pallas.items():
         got = jax.device_get(jax.jit(pr)(template))
         same = got.seg == ref.seg
         rel = np.abs(got.depth - ref.depth)[same] / ref.depth[same]
