@@ -1,9 +1,10 @@
 """Faults a run must survive with one clear line, or exactly: corrupt checkpoints, a killed run,
 a finished run resumed, flags that contradict the saved run, an unwritable --logdir, NaNs.
 
-One tiny CLI run (2 envs, 4 epochs of 50 steps, a checkpoint per epoch) is shared; copies of it
-are damaged. The corrupt-checkpoint cases run `train.py` in a subprocess, where the asyncio
-leftovers of an aborted Orbax read would print their tracebacks; the rest run in-process.
+One tiny CLI run (2 envs, epochs of 50 steps, a checkpoint per epoch) is shared; copies of it
+are damaged. Where the terminal or a kill matters `train.py` runs in a subprocess (the asyncio
+leftovers of an aborted Orbax read would print there); those runs share a compile cache, so the
+tiny run's programs are compiled once for the killed run and its resume too.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ import numpy as np
 import pytest
 from test_cli import ROOT, assert_user_error, cli, train
 
-from mjx_reach import checkpoint, runs, training
+from mjx_reach import checkpoint, compilation, runs, training
 
 TINY = [
     "--num-envs", "2",
@@ -42,11 +43,18 @@ def _in_tmp_path(tmp_path, monkeypatch):
 
 
 @pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory) -> Path:
+def cache(tmp_path_factory) -> Path:
+    """The compile cache of this module's `train.py` subprocesses."""
+    return tmp_path_factory.mktemp("compile_cache")
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory, cache) -> Path:
     """A finished tiny CLI run of 4 episodes (2 envs, epochs of 50 steps), a checkpoint each
     epoch, all kept."""
     logdir = tmp_path_factory.mktemp("faults") / "run"
-    assert train.main([*TINY, "--logdir", str(logdir)]) == 0
+    result = _train_py(*TINY, "--logdir", logdir, cache=cache)
+    assert result.returncode == 0, result.stderr[-2000:]
     return logdir
 
 
@@ -75,15 +83,15 @@ def _scramble_manifest(state: Path) -> None:
     manifest.write_bytes(np.random.default_rng(0).bytes(manifest.stat().st_size))
 
 
-def _train_py(*argv: str, timeout: float = 600) -> subprocess.CompletedProcess:
+def _env(cache: Path) -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if k != train.DEBUG_VARIABLE}
+    return {**env, compilation.CACHE_ENV: str(cache)}
+
+
+def _train_py(*argv: str | Path, cache: Path) -> subprocess.CompletedProcess:
+    command = [sys.executable, str(ROOT / "train.py"), *map(str, argv)]
     return subprocess.run(
-        [sys.executable, str(ROOT / "train.py"), *map(str, argv)],
-        cwd=ROOT,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
+        command, cwd=ROOT, env=_env(cache), capture_output=True, text=True, timeout=900
     )
 
 
@@ -97,14 +105,16 @@ def _train_py(*argv: str, timeout: float = 600) -> subprocess.CompletedProcess:
         ),
     ],
 )
-def test_corrupt_checkpoint_is_one_line_and_left_as_it_was(tiny_run, tmp_path, damage, command):
+def test_corrupt_checkpoint_is_one_line_and_left_as_it_was(
+    tiny_run, cache, tmp_path, damage, command
+):
     run, state = _copy(tiny_run, tmp_path / "run")
     damage(state)
     before = {p: p.read_bytes() for p in run.rglob("*") if p.is_file()}
     if command == "eval":
-        result = _train_py("eval", "--checkpoint", run, "--episodes", "2")
+        result = _train_py("eval", "--checkpoint", run, "--episodes", "2", cache=cache)
     else:
-        result = _train_py("--resume", "--logdir", run)
+        result = _train_py("--resume", "--logdir", run, cache=cache)
 
     assert result.returncode == 2, result.stderr[-2000:]
     lines = result.stderr.strip().splitlines()
@@ -132,12 +142,13 @@ def _raw(tree):
     return jax.tree.map(lambda x: jax.random.key_data(x) if is_key(x) else x, tree)
 
 
-def test_killed_run_resumes_to_the_uninterrupted_state(capsys, tiny_run, tmp_path):
+def test_killed_run_resumes_to_the_uninterrupted_state(tiny_run, cache, tmp_path):
     logdir = tmp_path / "killed"
     first = checkpoint.checkpoint_dir(logdir) / "1"
     proc = subprocess.Popen(
         [sys.executable, str(ROOT / "train.py"), *TINY, "--logdir", str(logdir)],
         cwd=ROOT,
+        env=_env(cache),
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )
@@ -146,12 +157,12 @@ def test_killed_run_resumes_to_the_uninterrupted_state(capsys, tiny_run, tmp_pat
             time.sleep(0.01)
         proc.send_signal(signal.SIGKILL)  # at once after the first checkpoint
     finally:
-        proc.wait(timeout=600)
-    assert first.is_dir()
+        proc.wait(timeout=900)
+    assert first.is_dir() and proc.returncode == -signal.SIGKILL, "not killed mid-run"
 
-    code, out, err = cli(capsys, "--resume", "--logdir", logdir)
+    resumed = _train_py("--resume", "--logdir", logdir, cache=cache)
 
-    assert code == 0, err
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
     chex.assert_trees_all_equal(_raw(_final_state(logdir)), _raw(_final_state(tiny_run)))
 
 
