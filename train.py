@@ -6,6 +6,7 @@
     python train.py --resume --logdir runs/state-...  # continue a run exactly where it stopped
     python train.py --pipeline curl --demos 64 --num-envs 64 --buffer-size 100000   # from pixels
     python train.py eval --checkpoint runs/state-... --episodes 1000 --video reach.mp4
+    python train.py export --checkpoint runs/curl-... --out policy.npz   # NumPy-only policy
 
 The host loop below only calls the jitted epoch (collect + update, one `lax.scan`), logs, saves
 Orbax checkpoints and draws the progress bar; everything else is pure JAX in `mjx_reach/`.
@@ -32,6 +33,7 @@ from mjx_reach import (
     compilation,
     curl,
     evaluation,
+    export,
     logs,
     run_dir,
     runs,
@@ -148,6 +150,21 @@ class EvalArgs:
     """Keep compiled programs in JAX's persistent cache, so a second run of the same
     configuration skips compiling: in $MJX_REACH_COMPILE_CACHE, else ~/.cache/mjx_reach/jax
     (safe to delete); MJX_REACH_COMPILE_CACHE=off also turns it off."""
+
+
+@dataclasses.dataclass(frozen=True)
+class ExportArgs:
+    """Write the greedy policy of a saved run to one .npz that `mjx_reach.policy` runs with
+    NumPy alone (docs/REAL_ARM.md)."""
+
+    checkpoint: Path
+    """Run directory (or its checkpoints/ folder)."""
+    out: Path
+    """The policy file to write, e.g. policy.npz."""
+    step: int | None = None
+    """Checkpoint step to export; default the latest."""
+    overwrite: bool = False
+    """Replace an existing --out file."""
 
 
 def build_configs(args: TrainArgs) -> tuple[training.TrainConfig, EnvConfig, sac.SACConfig]:
@@ -410,7 +427,10 @@ def evaluate(args: EvalArgs) -> None:
 
     num_envs = min(args.episodes, 1000)
     vec = trainer.make_vec(num_envs)
-    run = jax.jit(evaluation.make_evaluate(vec, keys))
+    # The agent is an argument, not a constant baked into the compiled evaluation.
+    run = jax.jit(
+        lambda agent, key: evaluation.make_evaluate(vec, sac.make_policy(agent, keys))(key)
+    )
     outputs, key = [], jax.random.key(args.seed)
     for _ in range(math.ceil(args.episodes / num_envs)):
         key, sub = jax.random.split(key)
@@ -425,10 +445,22 @@ def evaluate(args: EvalArgs) -> None:
             video_vec = trainer.make_vec(1)
         else:
             video_vec = VecReachEnv(ReachEnv(dataclasses.replace(vec.env.config, render=True)), 1)
-        record = evaluation.make_evaluate(video_vec, keys, record_frames=True)
-        frames = jax.jit(record)(agent, key)["pixels"]
+        policy = sac.make_policy(agent, keys)
+        frames = jax.jit(evaluation.make_evaluate(video_vec, policy, record_frames=True))(key)
+        frames = frames["pixels"]
         path = logs.write_video(np.asarray(frames[:, 0]), args.video)
         print(f"wrote {path}: front | wrist cameras of one episode")
+
+
+def export_policy(args: ExportArgs) -> None:
+    export.check_out(args.out, args.overwrite)
+    ckpt_dir = args.checkpoint
+    if (ckpt_dir / checkpoint.CHECKPOINT_SUBDIR).is_dir():
+        ckpt_dir = ckpt_dir / checkpoint.CHECKPOINT_SUBDIR
+    config = checkpoint.load_config(ckpt_dir, args.step)
+    trainer = runs.trainer_from_json(config, ckpt_dir.parent)
+    path, step = export.export_run(args.out, trainer, ckpt_dir, config, args.step, args.overwrite)
+    print(f"wrote {path}: the {trainer.config.pipeline} policy of {ckpt_dir} (epoch {step})")
 
 
 DEBUG_VARIABLE = "MJX_REACH_DEBUG"
@@ -439,6 +471,8 @@ def main(argv: list[str]) -> int:
     try:
         if argv[:1] == ["eval"]:
             evaluate(tyro.cli(EvalArgs, args=argv[1:], prog="train.py eval"))
+        elif argv[:1] == ["export"]:
+            export_policy(tyro.cli(ExportArgs, args=argv[1:], prog="train.py export"))
         else:
             train(tyro.cli(TrainArgs, args=argv, prog="train.py"), given_flags(argv))
     except (ValueError, FileExistsError, FloatingPointError, checkpoint.CheckpointError) as e:
