@@ -15,14 +15,9 @@ brax_run() {  # name, time limit (s), brax_baseline.py flags
   keep_log "$name" 12
 }
 
-ours_run() {  # name, time limit (s), train.py flags
-  local name=$1 limit=$2
-  shift 2
-  timeout "$limit" python3 train.py "$@" --checkpoint-every 0 --logdir "/tmp/r/$name" \
-    > "/tmp/r/$name.log" 2>&1
-  cp "/tmp/r/$name/metrics.csv" "$OUT/$name.csv"
-  python3 bench/brax_baseline.py --ours "/tmp/r/$name/metrics.csv" >> "$OUT/$name.jsonl"
-  keep_log "$name" 5
+ours_run() {  # name, time limit (s), train.py flags: train_run, then its figures as JSON
+  train_run "$@"
+  python3 bench/brax_baseline.py --ours "/tmp/r/$1/metrics.csv" >> "$OUT/$1.jsonl"
 }
 
 case "${1:-state}" in

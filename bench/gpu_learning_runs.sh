@@ -11,14 +11,6 @@
 # as it ends, so a call cut short keeps what finished.
 source bench/gpu_setup.sh
 
-run() {  # name, time limit (s), train.py flags
-  local name=$1 limit=$2
-  shift 2
-  timeout "$limit" python3 train.py "$@" --checkpoint-every 0 --logdir "/tmp/r/$name" \
-    > "/tmp/r/$name.log" 2>&1
-  cp "/tmp/r/$name/metrics.csv" "$OUT/$name.csv"
-  keep_log "$name"
-}
 
 speed() {  # batch size, extra flags: one JSON line per measurement in det_speed.jsonl
   python3 bench/detector_speed.py --batch-size "$@" 2>> /tmp/r/speed.log \
@@ -26,14 +18,14 @@ speed() {  # batch size, extra flags: one JSON line per measurement in det_speed
     >> "$OUT/det_speed.jsonl"
 }
 
-run state_g64 170 --num-envs 64 --episodes 3000 --updates-per-step 64
+train_run state_g64 170 --num-envs 64 --episodes 3000 --updates-per-step 64
 speed 256
 speed 256 --width-mult 1.5
 
 export XLA_PYTHON_CLIENT_MEM_FRACTION=0.3
-run image_demos 330 --pipeline image --num-envs 64 --demos 256 --demo-mode separate \
+train_run image_demos 330 --pipeline image --num-envs 64 --demos 256 --demo-mode separate \
   --episodes 3000 &
-run sparse_sep 300 --num-envs 64 --episodes 3000 --reward sparse --demos 256 \
+train_run sparse_sep 300 --num-envs 64 --episodes 3000 --reward sparse --demos 256 \
   --demo-mode separate --demo-fraction 0.5 --updates-per-step 32 &
 wait
 speed 4096 --iters 4 --train-steps-per-call 2

@@ -1,5 +1,5 @@
 # Sourced by the bench/gpu_*.sh scripts on the GPU machine: installs the carried wheels (.whl/),
-# sets up $OUT and /tmp/r, and defines keep_log.
+# sets up $OUT and /tmp/r, and defines keep_log and train_run.
 set -u
 OUT=${OUT:-runs/gpu_out}
 mkdir -p "$OUT" /tmp/r
@@ -18,4 +18,13 @@ nvidia-smi -L | tee -a "$OUT/logs.txt"
 keep_log() {  # name [lines]: /tmp/r/NAME.log's last lines, without progress-bar redraws
   { echo "=== $1"; tr '\r' '\n' < "/tmp/r/$1.log" | grep -v '%|' | tail -n "${2:-30}"; } \
     >> "$OUT/logs.txt"
+}
+
+train_run() {  # name, time limit (s), train.py flags: its CSV and log tail in $OUT
+  local name=$1 limit=$2
+  shift 2
+  timeout "$limit" python3 train.py "$@" --checkpoint-every 0 --logdir "/tmp/r/$name" \
+    > "/tmp/r/$name.log" 2>&1
+  cp "/tmp/r/$name/metrics.csv" "$OUT/$name.csv"
+  keep_log "$name" 8
 }

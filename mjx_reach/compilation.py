@@ -1,7 +1,7 @@
 """JAX's persistent compilation cache, and where a run's compile time goes.
 
-Compiling the init (demo recording included) and the epoch is most of a short run (on one H200,
-44-143 s before the first epoch is logged). JAX can keep compiled executables on disk, keyed by
+Compiling the init (demo recording included) and the epoch is most of a short run
+(docs/PERFORMANCE.md). JAX can keep compiled executables on disk, keyed by
 the program, its shapes, the XLA flags, the JAX version and the device, so a second run of the
 same configuration loads them instead of compiling. `enable_cache` turns that on (train.py does,
 by default); `compile_stats` adds up the seconds JAX spends tracing, lowering and compiling (or
@@ -43,17 +43,13 @@ def default_cache_dir() -> Path:
     return Path(base) / "mjx_reach" / "jax"
 
 
-def cache_disabled_by_env() -> bool:
-    return os.environ.get(CACHE_ENV, "").lower() in _OFF
-
-
 def enable_cache(directory: Path | None = None) -> Path | None:
     """Turn JAX's persistent compilation cache on in `directory` (default `default_cache_dir()`).
 
     Returns the directory, or None where `MJX_REACH_COMPILE_CACHE` turns the cache off. Call it
     before the first jitted call: JAX decides whether to use the cache once per process.
     """
-    if cache_disabled_by_env():
+    if os.environ.get(CACHE_ENV, "").lower() in _OFF:
         return None
     directory = directory or default_cache_dir()
     directory.mkdir(parents=True, exist_ok=True)
