@@ -74,6 +74,9 @@ class TrainArgs:
     """Share of every batch from the demo buffer with --demo-mode separate."""
     seed: int = 0
     """PRNG seed: the same seed on the same device gives the same run."""
+    seeds: int = 1
+    """Independent agents trained at once, in one program: seeds --seed, --seed + 1, ... (each
+    the run that seed alone gives). Logs and the final line give their mean and min-max."""
     preset: Literal["default", "paper"] = "default"
     """SAC hyperparameters: default (tuned for many envs) or paper (the paper's table)."""
     batch_size: int | None = None
@@ -163,6 +166,8 @@ class ExportArgs:
     """The policy file to write, e.g. policy.npz."""
     step: int | None = None
     """Checkpoint step to export; default the latest."""
+    seed_index: int = 0
+    """Which agent of a --seeds N run to export (0 to N - 1)."""
     overwrite: bool = False
     """Replace an existing --out file."""
 
@@ -202,6 +207,7 @@ def build_configs(args: TrainArgs) -> tuple[training.TrainConfig, EnvConfig, sac
         demo_mode=args.demo_mode,
         demo_fraction=args.demo_fraction,
         seed=args.seed,
+        seeds=args.seeds,
         # Absolute, so `train.py eval` finds it from any working directory.
         detector=None if args.detector is None else str(args.detector.absolute()),
     )
@@ -213,13 +219,18 @@ def default_logdir(args: TrainArgs) -> Path:
     return Path("runs") / f"{args.pipeline}-{args.reward}-{time.strftime('%Y%m%d-%H%M%S')}"
 
 
-def check_finite(metrics: dict[str, float], epoch: int, saver: checkpoint.CheckpointSaver) -> None:
-    bad = sorted(k for k, v in metrics.items() if not math.isfinite(v))
+def check_finite(
+    metrics: dict[str, np.ndarray], epoch: int, saver: checkpoint.CheckpointSaver
+) -> None:
+    """Stop on any metric not finite in any seed (`metrics`: (seeds,) arrays)."""
+    bad = sorted(k for k, v in metrics.items() if not np.all(np.isfinite(v)))
     if bad:
+        seeds = sorted({int(k) for n in bad for k in np.flatnonzero(~np.isfinite(metrics[n]))})
+        which = f" (seed index {', '.join(map(str, seeds))})" if len(metrics[bad[0]]) > 1 else ""
         last = saver.latest_step()
         where = f"the last good checkpoint is epoch {last}" if last else "no checkpoint was saved"
         raise FloatingPointError(
-            f"training diverged in epoch {epoch}: {', '.join(bad)} not finite; {where}. "
+            f"training diverged in epoch {epoch}: {', '.join(bad)} not finite{which}; {where}. "
             "Try --preset paper, a smaller --batch-size or another --seed."
         )
 
@@ -285,7 +296,8 @@ def run(args: TrainArgs, mesh: jax.sharding.Mesh, fresh: training.Trainer | None
     ckpt_dir = checkpoint.checkpoint_dir(logdir)
 
     if args.resume:
-        trainer = runs.trainer_from_json(checkpoint.load_config(ckpt_dir), logdir)
+        saved_config = checkpoint.load_config(ckpt_dir)
+        trainer = runs.trainer_from_json(saved_config, logdir)
         if args.episodes is not None:
             trainer = dataclasses.replace(
                 trainer, config=dataclasses.replace(trainer.config, episodes=args.episodes)
@@ -294,23 +306,24 @@ def run(args: TrainArgs, mesh: jax.sharding.Mesh, fresh: training.Trainer | None
     else:
         trainer = runs.keep_detector_copy(fresh, logdir)
     cfg = trainer.config
-    key = jax.random.key(cfg.seed)
-    # Envs split over the mesh, params replicated; the epoch keeps that layout.
-    shapes = jax.eval_shape(trainer.init, key)
-    layout = sharding.train_state_shardings(shapes, mesh, cfg.num_envs)
+    # Envs split over the mesh, params replicated, seeds whole; the epoch keeps that layout.
+    shapes = jax.eval_shape(trainer.init_seeds, training.seed_keys(trainer.config))
+    layout = sharding.train_state_shardings(shapes, mesh, cfg.num_envs, seed_axis=True)
     # Each gradient step's batch split over the devices too (gradients all-reduced).
     split = sharding.batch_sharding(mesh) if mesh.size > 1 else None
     epoch_fn = jax.jit(
-        trainer.make_epoch(split),
+        trainer.make_seeds_epoch(split),
         in_shardings=(layout,),
         out_shardings=(layout, sharding.replicated(mesh)),
         donate_argnums=0,
     )
 
     device = jax.devices()[0]
+    agents = f"{cfg.seeds} seeds x " if cfg.seeds > 1 else ""
     print(
-        f"mjx_reach: {cfg.pipeline} pipeline, {cfg.num_envs} envs, {cfg.episodes} episodes, "
-        f"on {mesh.size} x {device.platform} ({device.device_kind}); run directory {logdir}"
+        f"mjx_reach: {cfg.pipeline} pipeline, {agents}{cfg.num_envs} envs, {cfg.episodes} "
+        f"episodes, on {mesh.size} x {device.platform} ({device.device_kind}); "
+        f"run directory {logdir}"
     )
     start = time.perf_counter()
     # Where the time goes: compiling (or loading from the cache), recording demos (the rest of
@@ -319,9 +332,8 @@ def run(args: TrainArgs, mesh: jax.sharding.Mesh, fresh: training.Trainer | None
     demos_s = learning_s = 0.0
     if args.resume:
         # Read straight into this run's layout, whatever device count saved it.
-        abstract = sharding.with_shardings(checkpoint.abstract_state(shapes), layout)
-        state, _, epoch = checkpoint.restore(ckpt_dir, abstract)
-        done = int(state.stats.finished)
+        state, epoch = runs.restore_run(ckpt_dir, trainer, saved_config, shardings=layout)
+        done = int(state.stats.finished.min())
         if done >= cfg.episodes:
             print(
                 f"the run in {logdir} is finished: {done} episodes, its target {cfg.episodes}. "
@@ -333,7 +345,9 @@ def run(args: TrainArgs, mesh: jax.sharding.Mesh, fresh: training.Trainer | None
     else:
         if cfg.demos:
             print(f"recording {cfg.demo_envs} expert demos ...")
-        state = jax.block_until_ready(jax.jit(trainer.init, out_shardings=layout)(key))
+        state = jax.block_until_ready(
+            jax.jit(trainer.init_seeds, out_shardings=layout)(training.seed_keys(cfg))
+        )
         demos_s = (
             time.perf_counter() - start - (compilation.compile_stats() - compiled_at_start).seconds
         )
@@ -341,7 +355,7 @@ def run(args: TrainArgs, mesh: jax.sharding.Mesh, fresh: training.Trainer | None
     config_json = runs.configs_to_json(trainer)
     (logdir / "config.json").write_text(json.dumps(config_json, indent=2))
 
-    finished = int(state.stats.finished)
+    finished = int(state.stats.finished.min())  # the run ends when its slowest seed does
     with (
         checkpoint.CheckpointSaver(ckpt_dir, max_to_keep=args.keep_checkpoints) as saver,
         logs.MetricsLogger(
@@ -353,17 +367,20 @@ def run(args: TrainArgs, mesh: jax.sharding.Mesh, fresh: training.Trainer | None
     ):
         while finished < cfg.episodes:
             tick, compiled_before = time.perf_counter(), compilation.compile_stats()
-            state, metrics = epoch_fn(state)
-            metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
+            state, per_seed = epoch_fn(state)
+            per_seed = {k: np.asarray(v) for k, v in jax.device_get(per_seed).items()}
             compiled = compilation.compile_stats()
             seconds = time.perf_counter() - tick - (compiled - compiled_before).seconds
             learning_s += seconds
             epoch += 1
-            check_finite(metrics, epoch, saver)
-            steps = cfg.steps_per_epoch * cfg.num_envs
+            check_finite(per_seed, epoch, saver)
+            metrics = logs.seed_summary(per_seed)
+            # Throughput of all seeds together.
+            steps = cfg.steps_per_epoch * cfg.num_envs * cfg.seeds
             metrics["perf/env_steps_per_s"] = steps / seconds
             metrics["perf/updates_per_s"] = (
-                cfg.steps_per_epoch
+                steps
+                / cfg.num_envs
                 * trainer.sac_config.updates_per_step
                 * metrics["train/updating"]
                 / seconds
@@ -374,11 +391,11 @@ def run(args: TrainArgs, mesh: jax.sharding.Mesh, fresh: training.Trainer | None
             metrics["perf/demos_s"] = demos_s
             metrics["perf/learning_s"] = learning_s
             logger.log(int(metrics["env_steps"]), metrics)
-            done_now = int(metrics["episodes"])
+            done_now = int(per_seed["episodes"].min())
             bar.update(min(done_now, cfg.episodes) - min(finished, cfg.episodes))
             finished = done_now
             bar.set_postfix(
-                success=f"{metrics['episode/success_rate']:.1%}",
+                success=seed_spread(per_seed["episode/success_rate"]),
                 dist=f"{metrics['episode/final_distance']:.3f}",
                 sps=f"{metrics['perf/env_steps_per_s']:,.0f}",
             )
@@ -389,13 +406,17 @@ def run(args: TrainArgs, mesh: jax.sharding.Mesh, fresh: training.Trainer | None
     plot = logs.plot_success(
         logdir / "metrics.csv",
         logdir / "success.png",
-        title=f"{cfg.pipeline} pipeline, {trainer.env_config.reward} reward",
+        y="episode/success_rate",
+        title=f"{cfg.pipeline} pipeline, {trainer.env_config.reward} reward"
+        + (f", {cfg.seeds} seeds" if cfg.seeds > 1 else ""),
     )
     compiled = compilation.compile_stats() - compiled_at_start
     wall = time.perf_counter() - start
     print(
-        f"done: {finished} episodes in {wall:.0f} s; success rate over the last "
-        f"{min(finished, cfg.success_window)} episodes {metrics['episode/success_rate']:.1%}, "
+        f"done: {finished} episodes{' per seed' if cfg.seeds > 1 else ''} in {wall:.0f} s; "
+        "success rate over the last "
+        f"{min(finished, cfg.success_window)} episodes "
+        f"{seed_spread(per_seed['episode/success_rate'])}, "
         f"final distance {metrics['episode/final_distance']:.3f} m"
     )
     print(
@@ -404,6 +425,13 @@ def run(args: TrainArgs, mesh: jax.sharding.Mesh, fresh: training.Trainer | None
         f"learning {learning_s:.0f} s"
     )
     print(f"checkpoints in {ckpt_dir}, metrics in {logdir / 'metrics.csv'}, plot {plot}")
+
+
+def seed_spread(rates: np.ndarray) -> str:
+    """`91.0%`, or for several seeds their mean and range: `91.0% (84.2-97.1%, 3 seeds)`."""
+    if rates.size == 1:
+        return f"{float(rates[0]):.1%}"
+    return f"{rates.mean():.1%} ({rates.min():.1%}-{rates.max():.1%}, {rates.size} seeds)"
 
 
 def evaluate(args: EvalArgs) -> None:
@@ -416,14 +444,14 @@ def evaluate(args: EvalArgs) -> None:
     ckpt_dir = args.checkpoint
     if (ckpt_dir / checkpoint.CHECKPOINT_SUBDIR).is_dir():
         ckpt_dir = ckpt_dir / checkpoint.CHECKPOINT_SUBDIR
-    trainer = runs.trainer_from_json(checkpoint.load_config(ckpt_dir, args.step), ckpt_dir.parent)
+    config = checkpoint.load_config(ckpt_dir, args.step)
+    trainer = runs.trainer_from_json(config, ckpt_dir.parent)
     if trainer.env_config.render_backend == "pallas" and jax.default_backend() != "gpu":
         # Trained on a GPU: the JAX caster draws the same frames here.
         env_config = dataclasses.replace(trainer.env_config, render_backend="jax")
         trainer = dataclasses.replace(trainer, env_config=env_config)
-    abstract = checkpoint.abstract_state(jax.eval_shape(trainer.init, jax.random.key(0)))
-    state, _, step = checkpoint.restore(ckpt_dir, abstract, args.step)
-    agent, keys = state.agent, trainer.pipeline.obs_keys
+    state, step = runs.restore_run(ckpt_dir, trainer, config, args.step)
+    keys = trainer.pipeline.obs_keys
 
     num_envs = min(args.episodes, 1000)
     vec = trainer.make_vec(num_envs)
@@ -431,15 +459,29 @@ def evaluate(args: EvalArgs) -> None:
     run = jax.jit(
         lambda agent, key: evaluation.make_evaluate(vec, sac.make_policy(agent, keys))(key)
     )
-    outputs, key = [], jax.random.key(args.seed)
-    for _ in range(math.ceil(args.episodes / num_envs)):
-        key, sub = jax.random.split(key)
-        outputs.append(jax.device_get(run(agent, sub)))
-    result = evaluation.summarise(outputs, args.episodes)
-    print(
-        f"checkpoint {ckpt_dir} (epoch {step}): success rate {result.success_rate:.1%} over "
-        f"{result.episodes} episodes, mean final distance {result.mean_final_distance:.3f} m"
-    )
+    seeds = trainer.config.seeds
+    rates, distances = [], []
+    for k in range(seeds):  # every seed on the same evaluation episodes
+        agent = training.select_seed(state.agent, k)
+        outputs, key = [], jax.random.key(args.seed)
+        for _ in range(math.ceil(args.episodes / num_envs)):
+            key, sub = jax.random.split(key)
+            outputs.append(jax.device_get(run(agent, sub)))
+        result = evaluation.summarise(outputs, args.episodes)
+        rates.append(result.success_rate)
+        distances.append(result.mean_final_distance)
+        which = f"seed {trainer.config.seed + k}: " if seeds > 1 else ""
+        print(
+            f"checkpoint {ckpt_dir} (epoch {step}): {which}success rate {result.success_rate:.1%}"
+            f" over {result.episodes} episodes, mean final distance "
+            f"{result.mean_final_distance:.3f} m"
+        )
+    if seeds > 1:
+        print(
+            f"mean of {seeds} seeds: success rate {seed_spread(np.array(rates))}, mean final "
+            f"distance {np.mean(distances):.3f} m"
+        )
+    agent = training.select_seed(state.agent, 0)
     if args.video is not None:
         if trainer.pipeline.render:  # the pipeline's own env, detector wrapper included
             video_vec = trainer.make_vec(1)
@@ -459,7 +501,9 @@ def export_policy(args: ExportArgs) -> None:
         ckpt_dir = ckpt_dir / checkpoint.CHECKPOINT_SUBDIR
     config = checkpoint.load_config(ckpt_dir, args.step)
     trainer = runs.trainer_from_json(config, ckpt_dir.parent)
-    path, step = export.export_run(args.out, trainer, ckpt_dir, config, args.step, args.overwrite)
+    path, step = export.export_run(
+        args.out, trainer, ckpt_dir, config, args.step, args.overwrite, args.seed_index
+    )
     print(f"wrote {path}: the {trainer.config.pipeline} policy of {ckpt_dir} (epoch {step})")
 
 

@@ -33,7 +33,7 @@ import flax.linen as nn
 import jax
 import numpy as np
 
-from mjx_reach import checkpoint, networks, sac, training
+from mjx_reach import networks, runs, sac, training
 from mjx_reach.detector.boxes import default_boxes
 from mjx_reach.detector.model import Detector
 from mjx_reach.detector_obs import DETECT_EVERY, HISTORY, OBS_KEY
@@ -65,8 +65,10 @@ def export_run(
     config: dict[str, Any],
     step: int | None = None,
     overwrite: bool = False,
+    seed_index: int = 0,
 ) -> tuple[Path, int]:
-    """Restore checkpoint `step` (default the latest) of a run and write its greedy policy.
+    """Restore checkpoint `step` (default the latest) of a run and write one agent's greedy
+    policy (`seed_index`: which of a `--seeds N` run's agents).
 
     Args:
         out: the `.npz` to write (any name: no suffix is added).
@@ -82,12 +84,25 @@ def export_run(
     shapes_of = dataclasses.replace(
         trainer, env_config=dataclasses.replace(trainer.env_config, render_backend="jax")
     )
-    abstract = checkpoint.abstract_state(jax.eval_shape(shapes_of.init, jax.random.key(0)))
-    state, _, step = checkpoint.restore(checkpoint_dir, abstract, step)
+    seeds = trainer.config.seeds
+    if not 0 <= seed_index < seeds:
+        raise ValueError(
+            f"--seed-index {seed_index} is not an agent of this run: it trained {seeds} seed(s), "
+            f"so pass 0 to {seeds - 1}"
+        )
+    state, step = runs.restore_run(checkpoint_dir, shapes_of, config, step)
     meta, arrays = policy_arrays(
-        state.agent, trainer.pipeline, trainer.env_config, trainer.detector, config
+        training.select_seed(state.agent, seed_index),
+        trainer.pipeline,
+        trainer.env_config,
+        trainer.detector,
+        config,
     )
-    meta["source"] = {"checkpoint": str(Path(checkpoint_dir).absolute()), "step": step}
+    meta["source"] = {
+        "checkpoint": str(Path(checkpoint_dir).absolute()),
+        "step": step,
+        "seed": trainer.config.seed + seed_index,
+    }
     return write(out, meta, arrays, overwrite), step
 
 

@@ -126,6 +126,33 @@ class MetricsLogger:
         self._file = open(self.csv_path, "a", newline="")  # noqa: SIM115 (closed in close)
 
 
+SEED_COLUMNS = ("episodes", "episode/success_rate", "episode/final_distance")
+"""The metrics a run of several seeds also logs per seed, as `<key>/seed<k>` columns."""
+
+
+def seed_summary(
+    metrics: Mapping[str, Any], per_seed: Sequence[str] = SEED_COLUMNS
+) -> dict[str, float]:
+    """Scalars of the metrics of N agents (every value an (N,) array): each key's mean and, if
+    N > 1, `<key>/seed<k>` for each key in `per_seed` (their spread is what `plot_success`
+    shades)."""
+    values = {key: np.asarray(value, np.float64).reshape(-1) for key, value in metrics.items()}
+    summary = {key: float(np.mean(v)) for key, v in values.items()}
+    for key in per_seed:
+        if key in values and values[key].size > 1:
+            summary.update({f"{key}/seed{k}": float(v) for k, v in enumerate(values[key])})
+    return summary
+
+
+def seed_values(columns: Mapping[str, np.ndarray], key: str) -> np.ndarray | None:
+    """(rows, N) of the `<key>/seed<k>` columns of a read metrics CSV; None if it has none."""
+    names = [f"{key}/seed{k}" for k in range(len(columns))]
+    present = [name for name in names if name in columns]
+    if not present:
+        return None
+    return np.stack([columns[name] for name in present], axis=1)
+
+
 def read_metrics(csv_path: PathLike) -> dict[str, np.ndarray]:
     """The columns of a metrics CSV as float arrays (NaN where a row left a cell empty)."""
     header, rows = _read_csv(Path(csv_path))
@@ -146,6 +173,8 @@ def plot_success(
 
     `x` and `y` name CSV columns, exactly or by their last part (`"success_rate"` finds
     `eval/success_rate` if only one column ends that way). Rows missing either value are skipped.
+    A run of several seeds (`<y>/seed<k>` columns, `seed_summary`) is drawn as its mean with the
+    min-max over seeds shaded.
     Uses Matplotlib's Agg canvas directly, so no GUI and no global pyplot state.
 
     Returns:
@@ -170,8 +199,12 @@ def plot_success(
         keep = np.isfinite(xs) & np.isfinite(ys)
         if not keep.any():
             raise ValueError(f"{path} has no row with both {x_name} and {y_name}.")
-        axes.plot(xs[keep], ys[keep], marker="o", markersize=3, linewidth=1.5, label=label)
+        line = axes.plot(xs[keep], ys[keep], marker="o", markersize=3, linewidth=1.5, label=label)
         all_y.append(ys[keep])
+        seeds = seed_values(columns, y_name)
+        if seeds is not None:
+            low, high = np.nanmin(seeds[keep], axis=1), np.nanmax(seeds[keep], axis=1)
+            axes.fill_between(xs[keep], low, high, color=line[0].get_color(), alpha=0.2, lw=0)
     values = np.concatenate(all_y)
     if values.min() >= 0.0 and values.max() <= 1.0:  # a rate: show the whole [0, 1] range
         axes.set_ylim(-0.02, 1.02)

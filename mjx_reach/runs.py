@@ -16,14 +16,18 @@ from typing import Any, Literal
 
 import jax
 
-from mjx_reach import checkpoint, curl, sac, training
+from mjx_reach import checkpoint, curl, sac, sharding, training
 from mjx_reach.detector.model import Detector
 from mjx_reach.detector.saved import load_detector as load_saved_detector
 from mjx_reach.detector.saved import save_detector
 from mjx_reach.env import EnvConfig
 from mjx_reach.pipelines import get_pipeline
 
-CONFIG_VERSION = 2  # 2: the state pipeline observes the tip (its nets take 12 inputs, not 9)
+CONFIG_VERSION = 3
+"""3: the saved state has a leading seed axis (`TrainConfig.seeds`); 2: the state pipeline
+observes the tip (its nets take 12 inputs, not 9)."""
+ONE_AGENT_VERSIONS = (2,)
+"""Saved before the seed axis: one agent's state, read as a run of one seed."""
 PIXEL_BUFFER_SIZE = 100_000  # default replay capacity of the pipelines that store frames
 SPARSE_INIT_ALPHA = 0.01  # default initial temperature with a sparse reward
 BC_TARGET_ENTROPY = -18.0  # default entropy target with behaviour cloning: -3 per action dimension
@@ -99,10 +103,12 @@ def configs_to_json(trainer: training.Trainer) -> dict[str, Any]:
 def trainer_from_json(config: dict[str, Any], run_dir: Path) -> training.Trainer:
     """Rebuild the frozen configs of the run saved in `run_dir` (JSON lists back to tuples), and
     load its detector (a relative `detector` path is inside `run_dir`)."""
-    if config.get("version") != CONFIG_VERSION:
+    if config.get("version") not in (CONFIG_VERSION, *ONE_AGENT_VERSIONS):
+        readable = ", ".join(str(v) for v in (*ONE_AGENT_VERSIONS, CONFIG_VERSION))
         raise checkpoint.CheckpointError(
-            f"checkpoint config version {config.get('version')!r} is not {CONFIG_VERSION}: it was "
-            "written by another version of mjx_reach; evaluate it with that version"
+            f"checkpoint config version {config.get('version')!r} is not one this mjx_reach "
+            f"reads ({readable}): it was written by another version of mjx_reach; evaluate it "
+            "with that version"
         )
     build = checkpoint.config_from_json
     train_config = build(training.TrainConfig, config["train"])
@@ -114,6 +120,43 @@ def trainer_from_json(config: dict[str, Any], run_dir: Path) -> training.Trainer
         curl_config=build(curl.CurlConfig, config.get("curl", {})),
         detector=load_detector(train_config, run_dir),
     )
+
+
+def restore_run(
+    directory: Path,
+    trainer: training.Trainer,
+    config: dict[str, Any],
+    step: int | None = None,
+    shardings: Any = None,
+) -> tuple[training.TrainState, int]:
+    """Checkpoint `step` (default the latest) of a run, with its seed axis (`init_seeds`).
+
+    Args:
+        directory: the run's `checkpoints/` folder.
+        trainer: the run's trainer (`trainer_from_json(config, ...)`).
+        config: the config saved with that checkpoint (`checkpoint.load_config`): its version
+            says whether the state has the seed axis.
+        shardings: the layout to read into (`sharding.train_state_shardings(..., seed_axis=True)`);
+            None for the default device.
+
+    Returns:
+        `(state, step)`.
+
+    Raises:
+        CheckpointError: as `checkpoint.restore`.
+    """
+    if config.get("version") in ONE_AGENT_VERSIONS:
+        abstract = checkpoint.abstract_state(jax.eval_shape(trainer.init, jax.random.key(0)))
+        state, _, step = checkpoint.restore(directory, abstract, step)
+        state = jax.tree.map(lambda x: x[None], state)
+        return (state if shardings is None else jax.device_put(state, shardings)), step
+    abstract = checkpoint.abstract_state(
+        jax.eval_shape(trainer.init_seeds, training.seed_keys(trainer.config))
+    )
+    if shardings is not None:
+        abstract = sharding.with_shardings(abstract, shardings)
+    state, _, step = checkpoint.restore(directory, abstract, step)
+    return state, step
 
 
 def load_detector(config: training.TrainConfig, base: Path = Path()) -> Detector | None:

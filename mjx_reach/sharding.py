@@ -98,7 +98,7 @@ def batch_sharding(mesh: Mesh) -> NamedSharding:
     return NamedSharding(mesh, PartitionSpec(None, ENV_AXIS))
 
 
-def train_state_shardings(state: T, mesh: Mesh, num_envs: int) -> T:
+def train_state_shardings(state: T, mesh: Mesh, num_envs: int, seed_axis: bool = False) -> T:
     """The layout of a `training.TrainState` on `mesh`: its pytree of `NamedSharding` leaves.
 
     For `jax.jit(..., in_shardings=(s,), out_shardings=(s, replicated(mesh)))` of the epoch,
@@ -109,6 +109,8 @@ def train_state_shardings(state: T, mesh: Mesh, num_envs: int) -> T:
         mesh: from `make_mesh`, with axis `envs`.
         num_envs: the run's env count (`TrainConfig.num_envs`): every env-state leaf has it as
             axis 0, every buffer `data` leaf as axis 1.
+        seed_axis: the state has a leading seed axis (`Trainer.init_seeds`), which stays whole:
+            the env and buffer axes are then one further in.
 
     Raises:
         ValueError: `num_envs` does not split over the mesh's devices, or a leaf that should be
@@ -116,8 +118,10 @@ def train_state_shardings(state: T, mesh: Mesh, num_envs: int) -> T:
     """
     check_divisible(num_envs, mesh.shape[ENV_AXIS])
     full = replicated(mesh)
+    lead = int(seed_axis)
 
     def split(axis: int, where: str):
+        axis += lead
         spec = NamedSharding(mesh, PartitionSpec(*([None] * axis), ENV_AXIS))
 
         def leaf(path: Any, x: Any) -> NamedSharding:

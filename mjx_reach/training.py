@@ -16,9 +16,10 @@ sampled at `demo_fraction` of every batch (`separate`, as RLPD does).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Callable
-from typing import Literal
+from typing import Literal, TypeVar
 
 import jax
 import jax.numpy as jnp
@@ -31,6 +32,8 @@ from mjx_reach.detector.saved import TRAIN_HINT
 from mjx_reach.detector_obs import DetectorObsEnv
 from mjx_reach.env import EnvConfig, ReachEnv, State, VecReachEnv
 from mjx_reach.pipelines import Pipeline, get_pipeline
+
+T = TypeVar("T")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,11 +64,14 @@ class TrainConfig:
     success_window: int = 1_000
     """The reported success rate is over the last this-many finished episodes."""
     seed: int = 0
-    """PRNG seed of the whole run (env, agent, demos)."""
+    """PRNG seed of the whole run (env, agent, demos); with `seeds` > 1, of its first agent."""
+    seeds: int = 1
+    """Independent agents trained together in one program (vmapped over a leading axis of the
+    state): agent k is the one-seed run with seed `seed + k`."""
 
     def __post_init__(self) -> None:
         get_pipeline(self.pipeline)
-        for name in ("num_envs", "episodes", "steps_per_epoch", "success_window"):
+        for name in ("num_envs", "episodes", "steps_per_epoch", "success_window", "seeds"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.demos < 0:
@@ -327,6 +333,44 @@ class Trainer:
             return state, metrics
 
         return epoch
+
+    def init_seeds(self, keys: jax.Array) -> TrainState:
+        """Every agent's fresh run (`init`) from its key (`seed_keys(config)`), stacked on a
+        leading axis of `config.seeds`."""
+        return over_seeds(self.init, self.config.seeds)(keys)
+
+    def make_seeds_epoch(
+        self, batch_sharding: jax.sharding.Sharding | None = None
+    ) -> Callable[[TrainState], tuple[TrainState, dict[str, jax.Array]]]:
+        """`make_epoch` over the seed axis of `init_seeds`' state: every metric gets it too."""
+        return over_seeds(self.make_epoch(batch_sharding), self.config.seeds)
+
+
+def seed_keys(config: TrainConfig) -> jax.Array:
+    """(seeds,) PRNG keys: agent k's is `jax.random.key(seed + k)`, its one-seed run's."""
+    return jax.vmap(jax.random.key)(jnp.arange(config.seed, config.seed + config.seeds))
+
+
+def over_seeds(fn: Callable, seeds: int) -> Callable:
+    """`fn` of one agent's arrays, mapped over a leading seed axis of every input and output.
+
+    One seed calls `fn` itself on the squeezed inputs: vmap would batch every op by a size-1
+    axis, and a one-seed run stays the program it was before the axis existed.
+    """
+    if seeds > 1:
+        return jax.vmap(fn)
+
+    @functools.wraps(fn)  # the compiled program keeps fn's name (jit_epoch, in logs and caches)
+    def one(*args):
+        out = fn(*jax.tree.map(lambda x: x[0], args))
+        return jax.tree.map(lambda x: x[None], out)
+
+    return one
+
+
+def select_seed(tree: T, k: int) -> T:
+    """Agent `k`'s part of a pytree with a leading seed axis (a state, its metrics)."""
+    return jax.tree.map(lambda x: x[k], tree)
 
 
 def _select(obs: dict[str, jax.Array], keys: tuple[str, ...]) -> dict[str, jax.Array]:

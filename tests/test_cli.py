@@ -15,9 +15,10 @@ import sys
 from pathlib import Path
 
 import jax
+import numpy as np
 import pytest
 
-from mjx_reach import runs
+from mjx_reach import logs, runs
 from mjx_reach.detector.config import ModelConfig
 from mjx_reach.detector.model import Detector, init_params
 from mjx_reach.detector.saved import save_detector
@@ -72,9 +73,9 @@ def _in_tmp_path(tmp_path, monkeypatch):
 
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory) -> Path:
-    """A finished tiny CLI run: 2 epochs of 50 steps, checkpoints 1 and 2."""
+    """A finished tiny CLI run of 2 seeds: 2 epochs of 50 steps, checkpoints 1 and 2."""
     logdir = tmp_path_factory.mktemp("cli") / "run"
-    code = train.main([*TINY, "--logdir", str(logdir)])
+    code = train.main([*TINY, "--seeds", "2", "--seed", "5", "--logdir", str(logdir)])
     assert code == 0
     return logdir
 
@@ -266,7 +267,7 @@ def test_eval_of_a_run_saved_by_another_version(capsys, tiny_run, tmp_path):
     run, state = _broken_copy(tiny_run, tmp_path / "run")
     meta = state.parent / "config" / "metadata"
     config = json.loads(meta.read_text())
-    meta.write_text(json.dumps({**config, "version": runs.CONFIG_VERSION - 1}))
+    meta.write_text(json.dumps({**config, "version": 1}))
 
     code, out, err = cli(capsys, "eval", "--checkpoint", run, "--episodes", "2")
 
@@ -281,6 +282,12 @@ def test_tiny_run_writes_checkpoints_and_logs(tiny_run):
     assert sorted(p.name for p in (tiny_run / "checkpoints").iterdir()) == ["1", "2"]
     for name in ("config.json", "metrics.csv", "success.png"):
         assert (tiny_run / name).stat().st_size > 0, name
+    # Two seeds: the mean under each key, and the episode figures of each seed beside it.
+    columns = logs.read_metrics(tiny_run / "metrics.csv")
+    rates = logs.seed_values(columns, "episode/success_rate")
+    assert rates.shape == (2, 2)  # 2 epochs x 2 seeds
+    np.testing.assert_allclose(columns["episode/success_rate"], rates.mean(axis=1), atol=1e-6)
+    assert logs.seed_values(columns, "episodes")[-1].min() >= 2  # the run ran until both had
 
 
 def test_eval_reports_success_and_writes_a_video(capsys, tiny_run, tmp_path):
@@ -291,7 +298,10 @@ def test_eval_reports_success_and_writes_a_video(capsys, tiny_run, tmp_path):
     )
 
     assert code == 0, err
-    assert "(epoch 2): success rate" in out and "over 2 episodes" in out
+    # Each seed (5 and 6) on the same episodes, then their mean.
+    for seed in (5, 6):
+        assert f"(epoch 2): seed {seed}: success rate" in out, out
+    assert "over 2 episodes" in out and "mean of 2 seeds: success rate" in out
     data = video.read_bytes()
     assert len(data) > 1000 and data[4:8] == b"ftyp"  # an MP4 container
 

@@ -129,9 +129,8 @@ def test_corrupt_checkpoint_is_one_line_and_left_as_it_was(
 
 def _final_state(run: Path) -> training.TrainState:
     ckpt = checkpoint.checkpoint_dir(run)
-    trainer = runs.trainer_from_json(checkpoint.load_config(ckpt), run)
-    abstract = checkpoint.abstract_state(jax.eval_shape(trainer.init, jax.random.key(0)))
-    state, _, step = checkpoint.restore(ckpt, abstract)
+    config = checkpoint.load_config(ckpt)
+    state, step = runs.restore_run(ckpt, runs.trainer_from_json(config, run), config)
     assert step == _steps(run)[-1]
     return state
 
@@ -223,7 +222,5 @@ def test_non_finite_parameters_stop_the_run_and_keep_the_last_good_checkpoint(
     ckpt = checkpoint.checkpoint_dir(logdir)
     assert sorted(p.name for p in ckpt.iterdir()) == ["1"]  # the bad state never saved
     config = checkpoint.load_config(ckpt)
-    trainer = runs.trainer_from_json(config, logdir)
-    abstract = checkpoint.abstract_state(jax.eval_shape(trainer.init, jax.random.key(0)))
-    state, _, _ = checkpoint.restore(ckpt, abstract)
+    state, _ = runs.restore_run(ckpt, runs.trainer_from_json(config, logdir), config)
     chex.assert_tree_all_finite(state.agent.actor_params)

@@ -278,11 +278,15 @@ def test_loading_and_acting_import_no_jax(tmp_path, recorded, trained):
 
 @pytest.fixture(scope="module")
 def saved_run(tmp_path_factory) -> tuple[Path, training.TrainState]:
-    """A state run saved at its init (one checkpoint, step 1), as `train.py` saves runs."""
+    """A state run of 2 seeds saved at its init (one checkpoint, step 1), as `train.py` saves
+    runs."""
     trainer = training.Trainer(
-        training.TrainConfig(num_envs=2, steps_per_epoch=1), EnvConfig(), SAC_CONFIG
+        training.TrainConfig(num_envs=2, steps_per_epoch=1, seed=5, seeds=2),
+        EnvConfig(),
+        SAC_CONFIG,
     )
-    state = jax.jit(trainer.init, compiler_options=FAST_COMPILE)(jax.random.key(5))
+    init = jax.jit(trainer.init_seeds, compiler_options=FAST_COMPILE)
+    state = init(training.seed_keys(trainer.config))
     run = tmp_path_factory.mktemp("export") / "run"
     with checkpoint.CheckpointSaver(checkpoint.checkpoint_dir(run)) as saver:
         saver.save(1, state, runs.configs_to_json(trainer))
@@ -299,10 +303,22 @@ def test_export_command_writes_the_runs_policy(capsys, tmp_path, saved_run):
     assert f"wrote {out}" in stdout and "state policy" in stdout
     pi = policy.load(out)
     assert pi.meta["source"]["step"] == 1 and pi.meta["run_config"]["train"]["pipeline"] == "state"
-    obs = {k: np.asarray(v) for k, v in state.env.obs.items() if k in networks.STATE_KEYS}
-    actual = _act_state(pi, obs)
-    expected = np.asarray(_greedy(state.agent, obs)) * LIMITS  # home pose: far from any range end
-    _assert_actions_close(actual, expected)
+    # The first seed's agent by default, another with --seed-index; a seed the run lacks refused.
+    code, _, err = cli(
+        capsys, "export", "--checkpoint", run, "--out", tmp_path / "b", "--seed-index", "1"
+    )
+    assert code == 0, err
+    for index, path in enumerate((out, tmp_path / "b")):
+        pi = policy.load(path)
+        assert pi.meta["source"]["seed"] == 5 + index
+        one = training.select_seed(state, index)
+        obs = {k: np.asarray(v) for k, v in one.env.obs.items() if k in networks.STATE_KEYS}
+        expected = np.asarray(_greedy(one.agent, obs)) * LIMITS  # home pose: far from range ends
+        _assert_actions_close(_act_state(pi, obs), expected)
+    code, _, err = cli(
+        capsys, "export", "--checkpoint", run, "--out", tmp_path / "c", "--seed-index", "2"
+    )
+    assert_user_error(code, err, "--seed-index 2", "0 to 1")
 
 
 def test_export_refuses_an_existing_out_unless_overwrite(capsys, tmp_path, saved_run):

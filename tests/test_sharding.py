@@ -299,6 +299,26 @@ def test_layout_of_every_part_demo_buffer_included():
         sharding.train_state_shardings(shapes, sharding.make_mesh(1), 2)
 
 
+def test_layout_with_a_seed_axis_keeps_the_seeds_whole():
+    small = sac.SACConfig(
+        batch_size=16, actor_hidden=(32, 32), critic_hidden=(32, 32), buffer_size=2000
+    )
+    config = training.TrainConfig(num_envs=4, seeds=3)
+    trainer = training.Trainer(config, EnvConfig(episode_length=30), small)
+    shapes = jax.eval_shape(trainer.init_seeds, training.seed_keys(config))
+    layout = sharding.train_state_shardings(shapes, sharding.make_mesh(1), 4, seed_axis=True)
+
+    specs = {s.spec for s in jax.tree.leaves(layout.env)}
+    assert specs == {P(None, sharding.ENV_AXIS)}
+    assert {s.spec for s in jax.tree.leaves(layout.buffer.data)} == {
+        P(None, None, sharding.ENV_AXIS)
+    }
+    assert {s.spec for s in jax.tree.leaves(layout.agent)} == {P()}
+    # Without the flag the seed axis (3) is taken for the envs (4), and the error says so.
+    with pytest.raises(ValueError, match=r"env\..* should be the 4 envs"):
+        sharding.train_state_shardings(shapes, sharding.make_mesh(1), 4)
+
+
 def test_importing_train_starts_no_backend():
     # `--distributed` calls jax.distributed.initialize() first thing in train(), which JAX
     # refuses once a backend exists: importing the CLI and the package must not create one.

@@ -252,6 +252,56 @@ def test_same_seed_same_state_other_seed_differs(plain):
     assert not same, f"seeds 3 and 4 give the same {same}"
 
 
+# --- the seed axis --------------------------------------------------------------------------------
+
+# Float tolerance of agent k of a vmapped run against its one-seed run: vmap batches every matmul
+# and reduction, and XLA may order their sums differently (float32 rounding, ~1e-7 relative per
+# op); 30 env steps and 40 updates carry that to at most RELATIVE_TOL of each leaf's scale.
+RELATIVE_TOL = 1e-4
+
+
+def _assert_close_to(actual: training.TrainState, expected: training.TrainState, what: str):
+    """Integer leaves (counters, keys, buffer slots) equal; float leaves within RELATIVE_TOL of
+    each leaf's scale (joint accelerations are ~1e3, params ~1e-1). Returns the worst error."""
+    mine, theirs = _leaves(actual), _leaves(expected)
+    assert mine.keys() == theirs.keys()
+    worst = 0.0
+    for path, want in theirs.items():
+        if want.dtype.kind in "iub":
+            np.testing.assert_array_equal(mine[path], want, err_msg=f"{what} {path}")
+        elif want.size:
+            scale = max(float(np.max(np.abs(want))), 1e-3)
+            err = float(np.max(np.abs(mine[path] - want))) / scale
+            worst = max(worst, err)
+            assert err <= RELATIVE_TOL, f"{what} {path}: error {err:.1e} of its scale"
+    return worst
+
+
+def test_seed_axis_agent_k_is_the_one_seed_run(plain):
+    two = dataclasses.replace(PLAIN, config=dataclasses.replace(PLAIN.config, seed=3, seeds=2))
+    init = jax.jit(two.init_seeds, compiler_options=FAST_COMPILE)
+    epoch = jax.jit(two.make_seeds_epoch(), donate_argnums=0, compiler_options=FAST_COMPILE)
+    state = init(training.seed_keys(two.config))
+    for _ in range(3):  # the first epoch fills the buffer, the next two update
+        state, metrics = epoch(state)
+    assert metrics["episode/success_rate"].shape == (2,)
+
+    for k, seed in enumerate((3, 4)):
+        alone, _ = plain.run(plain.init(jax.random.key(seed)), epochs=3)
+        assert int(alone.agent.step) > 0, "no update ran: the comparison would prove nothing"
+        worst = _assert_close_to(training.select_seed(state, k), alone, f"seed {seed}")
+        print(f"seed {seed}: largest error of any float leaf, relative to its scale, {worst:.1e}")
+
+
+def test_one_seed_state_is_the_plain_run_with_a_leading_axis(plain):
+    # train.py always trains through `init_seeds`; one seed calls `init` itself, unbatched (a
+    # program of its own, so its floats may round differently).
+    init = jax.jit(PLAIN.init_seeds, compiler_options=FAST_COMPILE)
+    stacked = init(training.seed_keys(PLAIN.config))
+    assert jax.tree.leaves(stacked)[0].shape[0] == 1
+    _assert_close_to(training.select_seed(stacked, 0), plain.init(jax.random.key(0)), "one seed")
+
+
 # --- learning ------------------------------------------------------------------------------------
 
 

@@ -1,0 +1,371 @@
+"""The paper's Table 1 from one command: every pipeline without and with demonstrations, N seeds.
+
+    python -m mjx_reach.table1                       # the whole grid, 3 seeds, 3,000 episodes
+    python -m mjx_reach.table1 --cells curl curl+demos --seeds 2
+    python -m mjx_reach.table1 --report-only         # rewrite docs/TABLE1.md from finished cells
+
+Each cell is one `train.py` run of all its seeds (`--seeds N`, one vmapped program), in
+`<out>/<cell>/run`, beside its `command.txt` and `train.log`. A cell is done once its
+`<out>/<cell>/result.json` is written; a run cut short (a
+device call that ends) resumes from its last checkpoint on the next call, so a call loses at most
+the epochs since that checkpoint. The detector cells (`boxes`, `pixel`) share one detector: the
+`--detector` given, or one trained once into `<out>/detector`. After every cell the table
+(`--doc`, default docs/TABLE1.md) and its figure are rewritten from every finished cell.
+
+Success is counted as the paper does (the share of successes in the last 1,000 training
+episodes, sampled policy), read per seed where each seed's episode count first reaches 1/3, 2/3
+and all of `--episodes` (the paper's columns are at 10k / 20k / 30k episodes).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import re
+import shlex
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import tyro
+
+from mjx_reach import logs
+
+ROOT = Path(__file__).resolve().parents[1]
+TRAIN_PY = ROOT / "train.py"
+RESULT = "result.json"
+RUN = "run"  # the train.py run directory inside a cell's
+SUCCESS = "episode/success_rate"
+TARGET = 0.95  # "episodes to 95%"
+
+
+@dataclasses.dataclass(frozen=True)
+class Row:
+    """A row of the paper's table: how our `train.py` runs it, and the paper's figures."""
+
+    name: str
+    label: str
+    flags: tuple[str, ...]
+    paper: tuple[float, float, float] | None
+    """No imitation, at 10k / 20k / 30k episodes (%); None where the paper has no figure."""
+    paper_demos: tuple[float, float, float] | None
+    """The same with imitation."""
+    detector: bool = False
+    demo_flags: tuple[str, ...] = ()
+    """The cell with demos: flags beside `--demos N --demo-mode separate` (its measured recipe)."""
+
+
+# The recipes measured in docs/RESULTS.md: 64 updates per env step for the low-dimensional
+# observations, half of every batch from the demos with the sparse reward, cloning for `pixel`.
+ROWS = (
+    Row("state-sparse", "ball coordinates, sparse reward",
+        ("--reward", "sparse", "--updates-per-step", "32"), (3.5, 5.2, 6.6), None,
+        demo_flags=("--demo-fraction", "0.5")),
+    Row("state", "ball coordinates, continuous reward", ("--updates-per-step", "64"),
+        (98.2, 99.9, 99.9), None),
+    Row("boxes", "distance between two boxes", ("--pipeline", "boxes", "--updates-per-step", "64"),
+        (31.3, 42.7, 55.4), None, detector=True),
+    Row("pixel", "only the ball's box coordinates",
+        ("--pipeline", "pixel", "--updates-per-step", "64"), (45.2, 78.1, 82.0),
+        (73.1, 82.2, 85.2), detector=True, demo_flags=("--bc-weight", "10")),
+    Row("image", "raw image", ("--pipeline", "image"), (6.1, 7.1, 6.4), (70.6, 79.9, 81.3)),
+    Row("curl", "raw image + CURL", ("--pipeline", "curl"), (1.4, 0.7, 2.1), (91.2, 97.6, 98.3)),
+)  # fmt: skip
+DEMO_FLAGS = ("--demo-mode", "separate")
+"""With demonstrations: their own buffer, a fixed share of every batch (docs/RESULTS.md)."""
+CELLS = tuple(f"{row.name}{suffix}" for row in ROWS for suffix in ("", "+demos"))
+
+
+@dataclasses.dataclass(frozen=True)
+class Table1Args:
+    """Run the paper's Table 1 (every pipeline x imitation, N seeds) and write it as Markdown."""
+
+    cells: tuple[str, ...] = CELLS
+    """Cells to run (default all 12): a row name (state-sparse, state, boxes, pixel, image, curl),
+    with `+demos` for its imitation cell."""
+    seeds: int = 3
+    """Independent agents per cell (vmapped in one program)."""
+    episodes: int = 3_000
+    """Training episodes per seed; the table reads 1/3, 2/3 and all of them."""
+    num_envs: int = 64
+    """Envs per seed."""
+    demos: int = 256
+    """Expert episodes of every `+demos` cell."""
+    detector: Path | None = None
+    """Trained detector of the boxes and pixel cells; default: train one into <out>/detector."""
+    detector_flags: str = "--steps 20000 --batch-size 256 --learning-rate 3e-3"
+    """Flags of `python -m mjx_reach.detector train` when it trains the shared detector (default:
+    the detector of docs/RESULTS.md, AP@0.5 0.985 head, 0.988 ball); pass as
+    --detector-flags='...'."""
+    train_flags: str = "--checkpoint-every 5"
+    """More train.py flags for every cell, after (so overriding) the row's own; pass as
+    --train-flags='...'."""
+    out: Path = Path("runs/table1")
+    """Where the cells' run directories go."""
+    doc: Path = Path("docs/TABLE1.md")
+    """The Markdown table to write."""
+    figure: Path = Path("docs/table1.png")
+    """The figure to write (a panel per row, seeds shaded)."""
+    parallel: int = 1
+    """Cells run at once, sharing the device (each gets 1/parallel of a GPU's memory)."""
+    report_only: bool = False
+    """Run nothing: rewrite the table and figure from the finished cells."""
+
+
+def row_of(cell: str) -> Row:
+    name = cell.removesuffix("+demos")
+    for row in ROWS:
+        if row.name == name:
+            return row
+    raise ValueError(f"--cells: no cell {cell!r}; the cells are {', '.join(CELLS)}")
+
+
+def cell_command(cell: str, args: Table1Args, detector: Path | None) -> list[str]:
+    """The train.py command line of a fresh `cell` (without --logdir)."""
+    row = row_of(cell)
+    command = [
+        "python", "train.py", *row.flags,
+        "--num-envs", str(args.num_envs),
+        "--episodes", str(args.episodes),
+        "--seeds", str(args.seeds),
+    ]  # fmt: skip
+    if cell.endswith("+demos"):
+        command += ["--demos", str(args.demos), *DEMO_FLAGS, *row.demo_flags]
+    if row.detector:
+        command += ["--detector", str(detector)]
+    return command + shlex.split(args.train_flags)
+
+
+def run_table(args: Table1Args) -> None:
+    """Run every missing cell of `args.cells` (`parallel` at a time), then write the table."""
+    cells = list(dict.fromkeys(args.cells))
+    for cell in cells:
+        row_of(cell)
+    if args.seeds < 1 or args.episodes < 3 or args.parallel < 1:
+        raise ValueError("--seeds and --parallel must be >= 1 and --episodes >= 3")
+    args.out.mkdir(parents=True, exist_ok=True)
+    todo = [c for c in cells if not (args.out / c / RESULT).exists()]
+    if args.report_only:
+        todo = []
+    done = [c for c in cells if c not in todo]
+    if done and todo:
+        print(f"table1: {len(done)} cells already finished ({', '.join(done)}), {len(todo)} to run")
+    detector = args.detector
+    if detector is None and any(row_of(c).detector for c in todo):
+        detector = _shared_detector(args)
+    running: list[tuple[str, subprocess.Popen, float]] = []
+    while todo or running:
+        while todo and len(running) < args.parallel:
+            cell = todo.pop(0)
+            running.append((cell, _start(cell, args, detector), time.perf_counter()))
+        time.sleep(0.5)
+        for item in list(running):
+            cell, process, start = item
+            if process.poll() is None:
+                continue
+            running.remove(item)
+            log = args.out / cell / "train.log"
+            if process.returncode != 0:
+                tail = log.read_text()[-1500:] if log.exists() else ""
+                raise RuntimeError(
+                    f"table1: cell {cell} failed (exit {process.returncode}):\n{tail}"
+                )
+            result = cell_result(args.out / cell, args.episodes, time.perf_counter() - start)
+            (args.out / cell / RESULT).write_text(json.dumps(result, indent=2))
+            print(
+                f"table1: {cell} done: {_cell_text(result['at'][-1])} at {args.episodes} episodes"
+            )
+            write_report(args)
+    write_report(args)
+
+
+def _shared_detector(args: Table1Args) -> Path:
+    path = args.out / "detector"
+    if (path / "eval.json").exists():  # written once training and its report are done
+        return path.absolute()
+    print(f"table1: training the shared detector into {path}")
+    command = [
+        sys.executable, "-m", "mjx_reach.detector", "train", "--out", str(path), "--overwrite",
+    ]  # fmt: skip
+    subprocess.run([*command, *shlex.split(args.detector_flags)], check=True, cwd=ROOT)
+    return path.absolute()
+
+
+def _start(cell: str, args: Table1Args, detector: Path | None) -> subprocess.Popen:
+    """Start (or resume, from its last checkpoint) the train.py run of `cell`."""
+    cell_dir = (args.out / cell).absolute()
+    logdir = cell_dir / RUN
+    command = cell_command(cell, args, detector)
+    resume = (logdir / "checkpoints").is_dir() and any((logdir / "checkpoints").iterdir())
+    if resume:
+        argv = ["--resume", "--logdir", str(logdir), "--episodes", str(args.episodes)]
+        print(f"table1: {cell}: resuming {logdir}")
+    else:
+        # Nothing saved yet: whatever a cut-short start left there goes.
+        argv = [*command[2:], "--logdir", str(logdir), "--overwrite"]
+        print(f"table1: {cell}: {' '.join(command)}")
+    cell_dir.mkdir(parents=True, exist_ok=True)
+    (cell_dir / "command.txt").write_text(" ".join(command) + "\n")
+    env = dict(os.environ)
+    if args.parallel > 1:  # XLA takes 75% of a GPU by default: share it
+        env["XLA_PYTHON_CLIENT_MEM_FRACTION"] = f"{0.9 / args.parallel:.2f}"
+    log = open(cell_dir / "train.log", "a")  # noqa: SIM115 (the child holds it; closed with it)
+    return subprocess.Popen(
+        [sys.executable, str(TRAIN_PY), *argv], cwd=ROOT, stdout=log, stderr=subprocess.STDOUT,
+        env=env,
+    )  # fmt: skip
+
+
+def seed_curves(columns: dict[str, np.ndarray], key: str) -> np.ndarray:
+    """(rows, seeds) of `key` from a run's metrics: its per-seed columns, or the one column."""
+    per_seed = logs.seed_values(columns, key)
+    return columns[key][:, None] if per_seed is None else per_seed
+
+
+def cell_result(cell_dir: Path, episodes: int, wall_s: float) -> dict:
+    """Per-seed success at 1/3, 2/3 and all of `episodes`, episodes to 95%, greedy evaluation,
+    wall clock and card of a finished cell."""
+    columns = logs.read_metrics(cell_dir / RUN / logs.CSV_NAME)
+    counts, rates = seed_curves(columns, "episodes"), seed_curves(columns, SUCCESS)
+    at = []
+    for milestone in (episodes / 3, 2 * episodes / 3, episodes):
+        # Each seed's figure at its first logged epoch with that many episodes.
+        row = np.argmax(counts >= milestone - 1e-9, axis=0)
+        at.append(rates[row, np.arange(rates.shape[1])].tolist())
+    # A full window of 1,000 episodes (or the run's own, when shorter) before a rate counts.
+    window = min(1000, episodes)
+    reached = (rates >= TARGET) & (counts >= window)
+    to_target = [
+        float(counts[np.argmax(reached[:, k]), k]) if reached[:, k].any() else None
+        for k in range(rates.shape[1])
+    ]
+    greedy = columns.get("eval/success_rate")
+    log = (cell_dir / "train.log").read_text() if (cell_dir / "train.log").exists() else ""
+    card = re.findall(r"on \d+ x \w+ \(([^)]*)\)", log)
+    return {
+        "command": (cell_dir / "command.txt").read_text().strip(),
+        "seeds": rates.shape[1],
+        "episodes": episodes,
+        "at": at,
+        "episodes_to_95": to_target,
+        "greedy_eval": None if greedy is None else float(greedy[np.isfinite(greedy)][-1]),
+        "wall_clock_s": wall_s,
+        "train_wall_clock_s": float(columns["perf/wall_clock_s"][-1]),
+        "card": card[-1] if card else "unknown",
+    }
+
+
+def _cell_text(rates: list[float]) -> str:
+    values = 100 * np.asarray(rates)
+    if values.size == 1:
+        return f"{values[0]:.1f}%"
+    return f"{values.mean():.1f}% ({values.min():.1f}-{values.max():.1f})"
+
+
+def _paper_text(figures: tuple[float, float, float] | None) -> list[str]:
+    return ["" for _ in range(3)] if figures is None else [f"{f:.1f}%" for f in figures]
+
+
+def write_report(args: Table1Args) -> None:
+    """Write `args.doc` and `args.figure` from every finished cell under `args.out`."""
+    results = {}
+    for cell in CELLS:
+        path = args.out / cell / RESULT
+        if path.exists():
+            results[cell] = json.loads(path.read_text())
+    e = args.episodes
+    marks = [f"{m:,.0f}" for m in (e / 3, 2 * e / 3, e)]
+    lines = [
+        "# Table 1, reproduced",
+        "",
+        "Written by `python -m mjx_reach.table1`: success over the last 1,000 training episodes "
+        "(the sampled policy, as the paper counts it), mean over seeds (min-max), at our "
+        f"{' / '.join(marks)} episodes beside the paper's 10k / 20k / 30k. Greedy: the greedy "
+        "policy on fresh episodes at the end (where the run measured it). Episodes to 95%: the "
+        "first epoch with a full window of episodes at >= 95%, mean over the seeds that reached "
+        "it.",
+        "",
+        f"| row | demos | ours {marks[0]} | {marks[1]} | {marks[2]} | paper 10k | 20k | 30k "
+        "| episodes to 95% | greedy | wall clock | card |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
+    ]
+    for cell in CELLS:
+        row, demos = row_of(cell), cell.endswith("+demos")
+        paper = _paper_text(row.paper_demos if demos else row.paper)
+        result = results.get(cell)
+        if result is None:
+            ours, extra = ["not run"] * 3, ["", "", "", ""]
+        else:
+            ours = [_cell_text(r) for r in result["at"]]
+            reached = [x for x in result["episodes_to_95"] if x is not None]
+            n = len(result["episodes_to_95"])
+            to95 = f"{np.mean(reached):,.0f} ({len(reached)}/{n})" if reached else f"no (0/{n})"
+            greedy = result["greedy_eval"]
+            extra = [
+                to95,
+                "" if greedy is None else f"{100 * greedy:.1f}%",
+                f"{result['wall_clock_s']:.0f} s",
+                result["card"],
+            ]
+        lines.append(
+            f"| {row.label} | {'yes' if demos else 'no'} | "
+            + " | ".join([*ours, *paper, *extra])
+            + " |"
+        )
+    lines += [
+        "",
+        "Commands (each cell's run directory holds its `command.txt` and `train.log`):",
+        "",
+    ]
+    lines += [f"- `{cell}`: `{results[cell]['command']}`" for cell in CELLS if cell in results]
+    lines += ["", f"![success over episodes, a panel per row]({args.figure.name})", ""]
+    args.doc.parent.mkdir(parents=True, exist_ok=True)
+    args.doc.write_text("\n".join(lines))
+    _plot(args, results)
+
+
+def _plot(args: Table1Args, results: dict) -> None:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    figure = Figure(figsize=(12.0, 6.5), dpi=110)
+    FigureCanvasAgg(figure)
+    for i, row in enumerate(ROWS):
+        axes = figure.add_subplot(2, 3, i + 1)
+        for suffix, colour in (("", "tab:blue"), ("+demos", "tab:orange")):
+            cell = row.name + suffix
+            if cell not in results:
+                continue
+            columns = logs.read_metrics(args.out / cell / RUN / logs.CSV_NAME)
+            x, rates = columns["episodes"], seed_curves(columns, SUCCESS)
+            label = "with demos" if suffix else "no demos"
+            axes.plot(x, rates.mean(axis=1), color=colour, label=label)
+            axes.fill_between(x, rates.min(axis=1), rates.max(axis=1), color=colour, alpha=0.2)
+        axes.set_title(row.label, fontsize=9)
+        axes.set_ylim(-0.02, 1.02)
+        axes.set_xlabel("episodes")
+        axes.set_ylabel("success rate")
+        axes.grid(True, alpha=0.3)
+        if axes.lines:
+            axes.legend(fontsize=7)
+    figure.tight_layout()
+    args.figure.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(args.figure, format="png")
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = tyro.cli(Table1Args, args=argv, prog="python -m mjx_reach.table1")
+    try:
+        run_table(args)
+    except (ValueError, RuntimeError, subprocess.CalledProcessError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"table1: wrote {args.doc} and {args.figure}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,90 @@
+"""`python -m mjx_reach.table1`: every cell's command is one train.py accepts; a tiny table
+(2 cells, 2 seeds, a few episodes) cut short after its first cell resumes, runs only the missing
+cell, and writes the whole Markdown table and its figure.
+
+The run's cells are train.py processes on the CPU test shapes of tests/test_cli.py (2 envs, never
+updating SAC): this checks the runner, not learning.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import tyro
+
+from mjx_reach import table1
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = "--steps-per-epoch 50 --batch-size 8 --updates-per-step 1 --checkpoint-every 1"
+
+
+def _train_args():
+    spec = importlib.util.spec_from_file_location("train_for_table1", ROOT / "train.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # tyro looks the dataclasses' module up by name
+    spec.loader.exec_module(module)
+    return module.TrainArgs
+
+
+def test_every_cell_is_a_command_train_py_accepts():
+    train_args = _train_args()
+    args = table1.Table1Args(seeds=3, detector=Path("det"))
+    for cell in table1.CELLS:
+        command = table1.cell_command(cell, args, Path("/shared/det"))
+        parsed = tyro.cli(train_args, args=command[2:])
+        row = table1.row_of(cell)
+        assert parsed.seeds == 3 and parsed.episodes == 3000 and parsed.num_envs == 64
+        assert (parsed.demos == 256) == cell.endswith("+demos")
+        if cell.endswith("+demos"):
+            assert parsed.demo_mode == "separate"
+        # Every detector cell shares the one detector.
+        assert (parsed.detector == Path("/shared/det")) == row.detector
+    with pytest.raises(ValueError, match="no cell 'nope'"):
+        table1.row_of("nope")
+
+
+def _table(tmp_path: Path) -> list[str]:
+    return [
+        sys.executable, "-m", "mjx_reach.table1",
+        "--cells", "state-sparse", "state+demos",
+        "--seeds", "2", "--episodes", "3", "--num-envs", "2", "--demos", "2",
+        f"--train-flags={TINY}",
+        "--out", str(tmp_path / "cells"),
+        "--doc", str(tmp_path / "TABLE1.md"),
+        "--figure", str(tmp_path / "table1.png"),
+    ]  # fmt: skip
+
+
+def test_cut_short_table_resumes_only_the_missing_cells(tmp_path):
+    env = {**os.environ, "MJX_REACH_COMPILE_CACHE": str(tmp_path / "cache")}
+    first_result = tmp_path / "cells" / "state-sparse" / table1.RESULT
+    # Cut short (as a device call that ends) once the first cell is done.
+    table = subprocess.Popen(_table(tmp_path), cwd=ROOT, env=env, start_new_session=True)
+    deadline = time.monotonic() + 400
+    while not first_result.exists() and table.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert first_result.exists(), "the first cell never finished"
+    os.killpg(table.pid, signal.SIGKILL)
+    table.wait()
+    kept = first_result.read_bytes()
+    assert not (tmp_path / "cells" / "state+demos" / table1.RESULT).exists()
+
+    done = subprocess.run(_table(tmp_path), cwd=ROOT, env=env, capture_output=True, text=True)
+
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "1 cells already finished (state-sparse), 1 to run" in done.stdout
+    assert "table1: state-sparse:" not in done.stdout  # not started again
+    assert first_result.read_bytes() == kept
+    doc = (tmp_path / "TABLE1.md").read_text()
+    rows = [line for line in doc.splitlines() if line.startswith("| ") and "paper 10k" not in line]
+    assert len(rows) == len(table1.CELLS)
+    assert sum("not run" in row for row in rows) == len(table1.CELLS) - 2
+    assert "`python train.py --reward sparse" in doc and "--demos 2 --demo-mode separate" in doc
+    assert (tmp_path / "table1.png").read_bytes()[:4] == b"\x89PNG"
