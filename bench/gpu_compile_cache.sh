@@ -13,16 +13,6 @@ export MJX_REACH_COMPILE_CACHE=$PWD/runs/compile_cache
 which=${1:-all}
 [ "$which" = curl ] || rm -rf "$MJX_REACH_COMPILE_CACHE"
 
-timed() {  # name, time limit (s), train.py arguments: process wall clock into $OUT/times.txt
-  local name=$1 limit=$2 start
-  shift 2
-  start=$(date +%s%N)
-  timeout "$limit" python3 train.py "$@" > "/tmp/r/$name.log" 2>&1
-  echo "$name $(( ($(date +%s%N) - start) / 1000000 ))e-3" >> "$OUT/times.txt"
-  [ -f "/tmp/r/$name/metrics.csv" ] && cp "/tmp/r/$name/metrics.csv" "$OUT/$name.csv"
-  keep_log "$name" 6
-}
-
 STATE=(--num-envs 64 --episodes 3000 --updates-per-step 64 --checkpoint-every 0)
 CURL=(--pipeline curl --num-envs 64 --checkpoint-every 0)
 if [ "$which" != curl ]; then

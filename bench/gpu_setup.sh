@@ -1,5 +1,5 @@
 # Sourced by the bench/gpu_*.sh scripts on the GPU machine: installs the carried wheels (.whl/),
-# sets up $OUT and /tmp/r, and defines keep_log and train_run.
+# sets up $OUT and /tmp/r, and defines keep_log, train_run and timed.
 set -u
 OUT=${OUT:-runs/gpu_out}
 mkdir -p "$OUT" /tmp/r
@@ -27,4 +27,14 @@ train_run() {  # name, time limit (s), train.py flags: its CSV and log tail in $
     > "/tmp/r/$name.log" 2>&1
   cp "/tmp/r/$name/metrics.csv" "$OUT/$name.csv"
   keep_log "$name" 8
+}
+
+timed() {  # name, time limit (s), train.py arguments: process wall clock into $OUT/times.txt
+  local name=$1 limit=$2 start
+  shift 2
+  start=$(date +%s%N)
+  timeout "$limit" python3 train.py "$@" > "/tmp/r/$name.log" 2>&1
+  echo "$name $(( ($(date +%s%N) - start) / 1000000 ))e-3" >> "$OUT/times.txt"
+  [ -f "/tmp/r/$name/metrics.csv" ] && cp "/tmp/r/$name/metrics.csv" "$OUT/$name.csv"
+  keep_log "$name" 6
 }
