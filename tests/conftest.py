@@ -35,9 +35,11 @@ except Exception as e:
 """
 
 
-def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """Stop at collection, in one line, when tests that need MuJoCo's renderer cannot get GL."""
-    if not any(item.get_closest_marker("mujoco_gl") for item in items):
+def pytest_configure(config: pytest.Config) -> None:
+    """Stop at start, in one line, when MuJoCo's renderer cannot get GL (unless the tests that
+    need it are deselected with -m 'not mujoco_gl'). Under pytest-xdist only the controller
+    probes, before any worker starts."""
+    if hasattr(config, "workerinput") or "not mujoco_gl" in (config.option.markexpr or ""):
         return
     gl = os.environ["MUJOCO_GL"]
     probe = subprocess.run([sys.executable, "-c", _GL_PROBE], capture_output=True, text=True)
