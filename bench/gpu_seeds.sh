@@ -27,7 +27,7 @@ peak() {  # name, then the command: its peak GPU memory (MiB) into $OUT/memory.t
 }
 
 STATE=(--num-envs 64 --episodes 3000 --updates-per-step 64 --checkpoint-every 0)
-CURL=(--pipeline curl --num-envs 64 --episodes "${CURL_EPISODES:-1000}" --checkpoint-every 0)
+CURL=(--pipeline curl --num-envs 64 --episodes 1000 --checkpoint-every 0)
 for n in $counts; do
   [ "$which" != curl ] && peak "state_s$n" timed "state_s$n" 240 "${STATE[@]}" --seeds "$n" \
     --logdir "/tmp/r/state_s$n"

@@ -236,8 +236,6 @@ class CurlState:
     step: jax.Array
     """Contrastive steps taken (int32)."""
     config: CurlConfig = struct.field(pytree_node=False)
-    encoder: networks.ConvEncoder = struct.field(pytree_node=False)
-    """The critic's pixel encoder module, which the query and key params run through."""
 
 
 def make_optimizer(cfg: CurlConfig) -> optax.GradientTransformation:
@@ -265,7 +263,6 @@ def init(key: jax.Array, agent: sac.SACState, cfg: CurlConfig = CurlConfig()) ->
         opt_state=make_optimizer(cfg).init({"encoder": encoder, "w": w}),
         step=jnp.zeros((), jnp.int32),
         config=cfg,
-        encoder=agent.critic.encoder.pixel_encoder,
     )
 
 
@@ -293,7 +290,7 @@ def contrastive_loss(
         query_obs, key_obs: `(B, 2, S, S, 3)` uint8, two crops of the same frames.
         mask: optional `(B,)` row weights.
     """
-    encoder = state.encoder
+    encoder = make_pixel_encoder(state.config)
     query = encoder.apply({"params": params["encoder"]}, query_obs)  # (B, Z)
     key = jax.lax.stop_gradient(encoder.apply({"params": state.key_params}, key_obs))
     logits = info_nce_logits(query, key, params["w"])

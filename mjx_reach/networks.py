@@ -260,11 +260,6 @@ class ConvEncoder(nn.Module):
     and bilinear logits that stay in range."""
     crop_size: int | None = None
     """Centre-crop larger frames to this side first; None: use frames as they come."""
-    matmul_convs: bool = False
-    """Run each conv as one matmul of its shifted windows (`MatmulConv`, the same params and
-    function). For agents vmapped with their own weights (`TrainConfig.seeds`): vmap turns a
-    conv into a grouped conv, which ran a 3-seed curl epoch ~13x slower than one seed on an H100,
-    and a matmul into a batched GEMM."""
 
     @nn.compact
     def __call__(self, pixels: jax.Array) -> jax.Array:
@@ -274,19 +269,14 @@ class ConvEncoder(nn.Module):
         if self.crop_size is not None and x.shape[-2] > self.crop_size:
             x = center_crop(x, self.crop_size)
         x = x.astype(jnp.float32) / 255.0
-        for i, (width, stride) in enumerate(zip(self.filters, self.strides, strict=True)):
-            name = f"Conv_{i}"  # both kinds of conv keep nn.Conv's param names
-            if self.matmul_convs:
-                x = MatmulConv(width, self.kernel_size, stride, name=name)(x)
-            else:
-                x = nn.Conv(
-                    width,
-                    (self.kernel_size, self.kernel_size),
-                    strides=stride,
-                    padding="VALID",
-                    kernel_init=default_init(),
-                    name=name,
-                )(x)
+        for width, stride in zip(self.filters, self.strides, strict=True):
+            x = nn.Conv(
+                width,
+                (self.kernel_size, self.kernel_size),
+                strides=stride,
+                padding="VALID",
+                kernel_init=default_init(),
+            )(x)
             x = nn.relu(x)
         x = jnp.reshape(x, x.shape[:-3] + (-1,))
         for size in self.hidden_sizes:
@@ -295,37 +285,6 @@ class ConvEncoder(nn.Module):
         if self.layer_norm_tanh:
             x = jnp.tanh(nn.LayerNorm()(x))
         return x
-
-
-class MatmulConv(nn.Module):
-    """A VALID `nn.Conv` (same params: `kernel` (k, k, C_in, C_out), `bias`) computed as the
-    concatenated k * k shifted, strided windows of the input times the flattened kernel."""
-
-    features: int
-    kernel_size: int
-    stride: int
-
-    @nn.compact
-    def __call__(self, x: jax.Array) -> jax.Array:
-        k, s = self.kernel_size, self.stride
-        kernel = self.param("kernel", default_init(), (k, k, x.shape[-1], self.features))
-        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
-        out_h, out_w = (x.shape[-3] - k) // s + 1, (x.shape[-2] - k) // s + 1
-        windows = [
-            x[..., i : i + s * (out_h - 1) + 1 : s, j : j + s * (out_w - 1) + 1 : s, :]
-            for i in range(k)
-            for j in range(k)
-        ]  # (kh, kw, C_in) order, the kernel's
-        patches = jnp.concatenate(windows, axis=-1)
-        return patches @ kernel.reshape(-1, self.features) + bias
-
-
-def with_matmul_convs(encoder: nn.Module | None) -> nn.Module | None:
-    """`encoder` with its pixel encoder's convs as matmuls (`ConvEncoder.matmul_convs`), the
-    rest unchanged; any other encoder as it is."""
-    if isinstance(encoder, PixelStateEncoder) and isinstance(encoder.pixel_encoder, ConvEncoder):
-        return encoder.clone(pixel_encoder=encoder.pixel_encoder.clone(matmul_convs=True))
-    return encoder
 
 
 class PixelStateEncoder(nn.Module):

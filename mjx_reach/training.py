@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from mjx_reach import curl, expert, networks, replay, sac
+from mjx_reach import curl, expert, replay, sac
 from mjx_reach.detector.model import Detector
 from mjx_reach.detector.saved import TRAIN_HINT
 from mjx_reach.detector_obs import DetectorObsEnv
@@ -204,8 +204,6 @@ class Trainer:
             encoder = curl.make_encoder(self.curl_config)
         else:
             encoder = pipe.make_encoder()
-        if cfg.seeds > 1:  # each agent's own conv weights, vmapped: matmuls, not grouped convs
-            encoder = networks.with_matmul_convs(encoder)
         agent = sac.init(
             agent_key,
             obs,

@@ -176,39 +176,6 @@ def test_encoder_centre_crops_whole_frames_to_the_training_crop():
     assert whole.shape == (3, CURL_CONFIG.latent_dim)
 
 
-def test_matmul_convs_are_the_convs_and_vmap_to_no_grouped_conv():
-    """`ConvEncoder.matmul_convs` (the seed axis's encoder) has nn.Conv's params and function,
-    and vmapped over per-agent weights it lowers to matmuls, not grouped convolutions."""
-    plain = curl.make_pixel_encoder(CURL_CONFIG)
-    matmul = plain.clone(matmul_convs=True)
-    frames = jax.random.randint(jax.random.key(0), (B, 2, SIZE, SIZE, 3), 0, 256).astype(jnp.uint8)
-    params = plain.init(jax.random.key(1), frames)["params"]
-    assert jax.tree.structure(matmul.init(jax.random.key(1), frames)["params"]) == (
-        jax.tree.structure(params)
-    )
-    np.testing.assert_allclose(
-        matmul.apply({"params": params}, frames),
-        plain.apply({"params": params}, frames),
-        rtol=1e-5,
-        atol=1e-5,
-    )
-    two = jax.tree.map(lambda x: jnp.stack([x, 2 * x]), params)
-
-    def lowered(module):
-        run = jax.vmap(lambda p, f: module.apply({"params": p}, f), in_axes=(0, None))
-        return jax.jit(run).lower(two, frames).as_text()
-
-    assert "feature_group_count = 2" in lowered(plain)  # what the option is for
-    assert "convolution" not in lowered(matmul)
-    # A trainer of several seeds builds its encoder so.
-    seeds = dataclasses.replace(
-        CURL_TRAINER, config=dataclasses.replace(CURL_TRAINER.config, seeds=2)
-    )
-    shapes = jax.eval_shape(seeds.init_seeds, training.seed_keys(seeds.config))
-    assert shapes.agent.critic.encoder.pixel_encoder.matmul_convs
-    assert shapes.aux.encoder.matmul_convs
-
-
 def test_crop_and_encoder_sizes_are_checked():
     with pytest.raises(ValueError, match="crop_size"):
         dataclasses.replace(CURL_CONFIG, crop_size=20).check_frames(SIZE)
