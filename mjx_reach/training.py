@@ -334,16 +334,25 @@ class Trainer:
 
         return epoch
 
+    @property
+    def seeds_batched(self) -> bool:
+        """Whether the agents run batched (vmap) or one after another (`over_seeds`): batched
+        unless the learner reads frames. Vmapped over agents with their own conv weights, each
+        conv becomes a grouped conv: a 3-seed curl epoch ran 13x slower than one seed on an H100
+        (convs as batched matmuls instead: still 6.5x, docs/PERFORMANCE.md)."""
+        return "pixels" not in self.pipeline.obs_keys
+
     def init_seeds(self, keys: jax.Array) -> TrainState:
         """Every agent's fresh run (`init`) from its key (`seed_keys(config)`), stacked on a
         leading axis of `config.seeds`."""
-        return over_seeds(self.init, self.config.seeds)(keys)
+        return over_seeds(self.init, self.config.seeds, self.seeds_batched)(keys)
 
     def make_seeds_epoch(
         self, batch_sharding: jax.sharding.Sharding | None = None
     ) -> Callable[[TrainState], tuple[TrainState, dict[str, jax.Array]]]:
         """`make_epoch` over the seed axis of `init_seeds`' state: every metric gets it too."""
-        return over_seeds(self.make_epoch(batch_sharding), self.config.seeds)
+        epoch = self.make_epoch(batch_sharding)
+        return over_seeds(epoch, self.config.seeds, self.seeds_batched)
 
 
 def seed_keys(config: TrainConfig) -> jax.Array:
@@ -351,14 +360,19 @@ def seed_keys(config: TrainConfig) -> jax.Array:
     return jax.vmap(jax.random.key)(jnp.arange(config.seed, config.seed + config.seeds))
 
 
-def over_seeds(fn: Callable, seeds: int) -> Callable:
+def over_seeds(fn: Callable, seeds: int, batched: bool = True) -> Callable:
     """`fn` of one agent's arrays, mapped over a leading seed axis of every input and output.
 
-    One seed calls `fn` itself on the squeezed inputs: vmap would batch every op by a size-1
-    axis, and a one-seed run stays the program it was before the axis existed.
+    Several seeds: `jax.vmap` if `batched` (one batched program: cheap where each agent leaves
+    the device idle), else `jax.lax.map` (the agents one after another in one program, each
+    running the one-seed ops). One seed calls `fn` itself on the squeezed inputs: vmap would
+    batch every op by a size-1 axis, and a one-seed run stays the program it was before the
+    axis existed.
     """
-    if seeds > 1:
+    if seeds > 1 and batched:
         return jax.vmap(fn)
+    if seeds > 1:
+        return functools.wraps(fn)(lambda *args: jax.lax.map(lambda xs: fn(*xs), args))
 
     @functools.wraps(fn)  # the compiled program keeps fn's name (jit_epoch, in logs and caches)
     def one(*args):

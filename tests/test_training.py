@@ -11,6 +11,7 @@ ball in a 30-step episode, while SAC with demos learns it in a few thousand upda
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 from collections.abc import Callable
@@ -277,10 +278,13 @@ def _assert_close_to(actual: training.TrainState, expected: training.TrainState,
     return worst
 
 
-def test_seed_axis_agent_k_is_the_one_seed_run(plain):
+@pytest.mark.parametrize("batched", [True, False], ids=["vmap", "one-by-one"])
+def test_seed_axis_agent_k_is_the_one_seed_run(plain, batched):
     two = dataclasses.replace(PLAIN, config=dataclasses.replace(PLAIN.config, seed=3, seeds=2))
-    init = jax.jit(two.init_seeds, compiler_options=FAST_COMPILE)
-    epoch = jax.jit(two.make_seeds_epoch(), donate_argnums=0, compiler_options=FAST_COMPILE)
+    assert two.seeds_batched  # a state learner; the frame learners run one by one
+    over = functools.partial(training.over_seeds, seeds=2, batched=batched)
+    init = jax.jit(over(two.init), compiler_options=FAST_COMPILE)
+    epoch = jax.jit(over(two.make_epoch()), donate_argnums=0, compiler_options=FAST_COMPILE)
     state = init(training.seed_keys(two.config))
     for _ in range(3):  # the first epoch fills the buffer, the next two update
         state, metrics = epoch(state)
