@@ -35,6 +35,7 @@ from mjx_reach import (
     evaluation,
     export,
     logs,
+    randomize,
     run_dir,
     runs,
     sac,
@@ -42,6 +43,7 @@ from mjx_reach import (
     training,
 )
 from mjx_reach.env import EnvConfig, ReachEnv, VecReachEnv
+from mjx_reach.randomize import Part, Preset
 
 
 @dataclasses.dataclass(frozen=True)
@@ -104,6 +106,12 @@ class TrainArgs:
     render_backend: Literal["auto", "jax", "pallas", "warp"] = "auto"
     """Camera renderer of the pixel pipelines: auto = the fused Pallas kernel on a GPU, the JAX
     ray caster elsewhere (same images)."""
+    randomize: Preset = "off"
+    """Randomise the frames of every episode (pipelines that render): `default` varies the
+    colours, light, camera poses and fields of view, brightness, contrast and noise;
+    `distractor` adds a second, green ball (ranges: docs/RANDOMIZE.md)."""
+    randomize_scale: float = 1.0
+    """Every --randomize range times this."""
     steps_per_epoch: int = 100
     """Env steps per jitted epoch (between logs and checkpoints)."""
     logdir: Path | None = None
@@ -146,6 +154,14 @@ class EvalArgs:
     """Replace an existing --video file."""
     seed: int = 1_000_003
     """PRNG seed of the evaluation episodes (different from training's by default)."""
+    randomize: Literal["off", "train", "default", "distractor"] = "off"
+    """Randomised frames to evaluate under: off = the clean scene; train = the run's own
+    training ranges; or a `train.py --randomize` preset (docs/RANDOMIZE.md). The same --seed
+    gives the same episodes (poses, balls) under every choice."""
+    randomize_scale: float = 1.0
+    """Every --randomize range times this (e.g. 1.5: wider than training's)."""
+    randomize_only: tuple[Part, ...] = ()
+    """Only these parts of --randomize (e.g. light, or ball robot floor); default all."""
     compile_cache: bool = True
     """Keep compiled programs in JAX's persistent cache, so a second run of the same
     configuration skips compiling: in $MJX_REACH_COMPILE_CACHE, else ~/.cache/mjx_reach/jax
@@ -206,7 +222,20 @@ def build_configs(args: TrainArgs) -> tuple[training.TrainConfig, EnvConfig, sac
         detector=None if args.detector is None else str(args.detector.absolute()),
     )
     backend = runs.resolve_backend(args.render_backend)
-    return train_config, EnvConfig(reward=args.reward, render_backend=backend), sac_config
+    env_config = EnvConfig(
+        reward=args.reward,
+        render_backend=backend,
+        randomize=randomize.resolve(args.randomize, args.randomize_scale),
+    )
+    return train_config, env_config, sac_config
+
+
+def eval_env_config(args: EvalArgs, trained: EnvConfig) -> EnvConfig:
+    """The env a run of `trained` is evaluated in: its own, with the frames --randomize asks."""
+    ranges = randomize.resolve(
+        args.randomize, args.randomize_scale, args.randomize_only, trained.randomize
+    )
+    return dataclasses.replace(trained, randomize=ranges)
 
 
 def default_logdir(args: TrainArgs) -> Path:
@@ -424,6 +453,8 @@ def evaluate(args: EvalArgs) -> None:
     abstract = checkpoint.abstract_state(jax.eval_shape(trainer.init, jax.random.key(0)))
     state, _, step = checkpoint.restore(ckpt_dir, abstract, args.step)
     agent, keys = state.agent, trainer.pipeline.obs_keys
+    # After the restore: the saved env states hold the run's own draws, if any.
+    trainer = dataclasses.replace(trainer, env_config=eval_env_config(args, trainer.env_config))
 
     num_envs = min(args.episodes, 1000)
     vec = trainer.make_vec(num_envs)

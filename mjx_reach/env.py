@@ -32,7 +32,8 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
-from mjx_reach import render, renderers
+from mjx_reach import randomize, render, renderers
+from mjx_reach.randomize import RandomizeConfig
 from mjx_reach.sharding import per_env_shard
 
 ARM_JOINTS = ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3")
@@ -46,10 +47,15 @@ VELOCITY_LIMITS = (np.pi, np.pi, np.pi, 2 * np.pi, 2 * np.pi, 2 * np.pi)
 XML = "assets/ur3_reach.xml"
 
 
-def load_model() -> mujoco.MjModel:
-    """The UR3 reach scene of `assets/ur3_reach.xml` as a `mujoco.MjModel`."""
+def load_model(distractor: bool = False) -> mujoco.MjModel:
+    """The UR3 reach scene of `assets/ur3_reach.xml` as a `mujoco.MjModel`; with `distractor`,
+    plus the distractor ball of domain randomisation (`randomize.add_distractor`)."""
     xml = resources.files("mjx_reach").joinpath(XML).read_text()
-    return mujoco.MjModel.from_xml_string(xml)
+    if not distractor:
+        return mujoco.MjModel.from_xml_string(xml)
+    spec = mujoco.MjSpec.from_string(xml)
+    randomize.add_distractor(spec)
+    return spec.compile()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -88,6 +94,10 @@ class EnvConfig:
     `obs["pixels/wrist"]` (H, W, 3) float32 in [0, 1], one entry per camera as Brax's vision
     networks read them. Off (the project's trainer): timeouts end episodes here and the frames
     are `obs["pixels"]` (2, H, W, 3) uint8."""
+    randomize: RandomizeConfig = RandomizeConfig()
+    """Per-episode randomisation of the frames (colours, light, cameras, image, a distractor;
+    `mjx_reach.randomize`), all off by default. It changes rendered frames only, so it applies
+    only with `render`."""
 
     def __post_init__(self) -> None:
         if self.episode_length < 1:
@@ -110,6 +120,7 @@ class EnvConfig:
             raise ValueError(
                 f"render_backend must be 'jax', 'pallas' or 'warp', got {self.render_backend!r}"
             )
+        randomize.check_backend(self.randomize, self.render_backend)
 
 
 @struct.dataclass
@@ -124,7 +135,8 @@ class State:
     entries this step). `info`: target_pos (3,) and step, copies of what `data` holds (the ball's
     mocap position; `data.time` in control steps), truncation (1 at a timeout), reset_step (1
     when this state starts a new episode, so the transition into it must not be learned from),
-    rng (this env's key for its next reset).
+    rng (this env's key for its next reset) and, when the frames are randomised, randomize (the
+    episode's `randomize.Draws`; the distractor's position is in `data.mocap_pos`).
     """
 
     data: mjx.Data
@@ -140,7 +152,8 @@ class ReachEnv:
 
     def __init__(self, config: EnvConfig = EnvConfig()):
         self.config = config
-        self.mj_model = load_model()
+        randomized = config.render and config.randomize.enabled
+        self.mj_model = load_model(distractor=randomized and config.randomize.distractor)
         self.mjx_model = mjx.put_model(self.mj_model)
         m = self.mj_model
         self._qpos_adr = np.array([m.jnt_qposadr[m.joint(j).id] for j in ARM_JOINTS])
@@ -156,6 +169,14 @@ class ReachEnv:
             if config.render
             else None
         )
+        self.randomizer = (
+            randomize.Randomizer(
+                config.randomize, m, self._scene, (config.target_low, config.target_high)
+            )
+            if randomized
+            else None
+        )
+        """The draws and their use, when the frames are randomised; else None."""
 
     @property
     def action_size(self) -> int:
@@ -219,6 +240,7 @@ class ReachEnv:
     def reset_physics(self, key: jax.Array) -> State:
         """`reset` without rendering: `obs["pixels"]` (if configured) is zeros."""
         cfg = self.config
+        reset_key = key
         key, noise_key, target_key = jax.random.split(key, 3)
         noise = jax.random.uniform(
             noise_key, (len(ARM_JOINTS),), minval=-cfg.init_noise, maxval=cfg.init_noise
@@ -234,8 +256,13 @@ class ReachEnv:
             minval=jnp.asarray(cfg.target_low, jnp.float32),
             maxval=jnp.asarray(cfg.target_high, jnp.float32),
         )
+        mocap, placed = self._target_mocap, target
+        rand = self.randomizer
+        if rand is not None and rand.distractor_mocap is not None:
+            mocap = np.asarray([mocap, rand.distractor_mocap])
+            placed = jnp.stack([target, rand.distractor_position(reset_key, target)])
         # Positions only: `mjx.step` runs the full forward pass itself before integrating.
-        data = posed_data(self.mjx_model, self._target_mocap, qpos, target)
+        data = posed_data(self.mjx_model, mocap, qpos, placed)
         distance = self._distance(data, target)
         zero = jnp.zeros((), jnp.float32)
         metrics = {
@@ -252,6 +279,8 @@ class ReachEnv:
             "reset_step": jnp.ones((), jnp.float32),
             "rng": key,
         }
+        if rand is not None:
+            info[randomize.INFO_KEY] = rand.draw(reset_key)
         obs = self._observe(data, target)
         return State(data=data, obs=obs, reward=zero, done=zero, metrics=metrics, info=info)
 
@@ -338,11 +367,18 @@ class ReachEnv:
         return stepped, blew_up
 
     def render_state(self, state: State) -> State:
-        """Fill `obs["pixels"]` (2, H, W, 3) uint8 with the JAX ray caster, if rendering is on."""
+        """Fill `obs["pixels"]` (2, H, W, 3) uint8 with the JAX ray caster, if rendering is on
+        (randomised as the episode's draws say)."""
         if self._scene is None:
             return state
-        frames = render.render(self._scene, state.data)
-        return state.replace(obs={**state.obs, **self.pixel_obs(frames.rgb)})
+        rand = self.randomizer
+        if rand is None:
+            rgb = render.render(self._scene, state.data).rgb
+        else:
+            draws = state.info[randomize.INFO_KEY]
+            rgb = render.render(self._scene, rand.view(state.data, draws), draws.look).rgb
+            rgb = rand.develop(rgb, draws, state.info["step"])
+        return state.replace(obs={**state.obs, **self.pixel_obs(rgb)})
 
     def pixel_obs(self, rgb: jax.Array) -> dict[str, jax.Array]:
         """Camera frames `rgb` (..., 2, H, W, 3) uint8 as the `obs` entries of `EnvConfig.brax`'s
@@ -387,9 +423,12 @@ class ReachEnv:
         return jnp.clip(velocity, jnp.minimum(low, 0.0), jnp.maximum(high, 0.0))
 
 
-def posed_data(mjx_model: mjx.Model, mocap: int, qpos: jax.Array, ball: jax.Array) -> mjx.Data:
+def posed_data(
+    mjx_model: mjx.Model, mocap: int | np.ndarray, qpos: jax.Array, ball: jax.Array
+) -> mjx.Data:
     """One scene's `mjx.Data` at joint angles `qpos` (nq,) with mocap body `mocap` (the ball) at
-    `ball` (3,): positions and cameras computed (`kinematics` + `camlight`), no dynamics."""
+    `ball` (3,) (or mocap bodies (k,) at (k, 3)): positions and cameras computed (`kinematics` +
+    `camlight`), no dynamics."""
     data = mjx.make_data(mjx_model)
     data = data.replace(qpos=qpos, mocap_pos=data.mocap_pos.at[mocap].set(ball))
     return mjx.camlight(mjx_model, mjx.kinematics(mjx_model, data))
@@ -491,10 +530,19 @@ class VecReachEnv:
     def _with_pixels(self, state: State) -> State:
         if self._render is None:
             return state
+        rand = self.env.randomizer
+        data, look = state.data, None
+        if rand is not None:  # the episode's cameras and look
+            draws = state.info[randomize.INFO_KEY]
+            data, look = jax.vmap(rand.view)(data, draws), draws.look
 
-        def draw(data: mjx.Data) -> jax.Array:
-            return self._render(data).rgb
+        def draw(batch: tuple[mjx.Data, render.Look | None]) -> jax.Array:
+            data, look = batch
+            return (self._render(data) if look is None else self._render(data, look)).rgb
 
         if self.env.config.render_backend != "warp":  # Warp is built for all envs at once
             draw = per_env_shard(draw)
-        return state.replace(obs={**state.obs, **self.env.pixel_obs(draw(state.data))})
+        rgb = draw((data, look))
+        if rand is not None:
+            rgb = jax.vmap(rand.develop)(rgb, draws, state.info["step"])
+        return state.replace(obs={**state.obs, **self.env.pixel_obs(rgb)})

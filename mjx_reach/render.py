@@ -97,6 +97,36 @@ class Scene:
 
 
 @struct.dataclass
+class Look:
+    """Per-env render inputs that replace the scene's constants (domain randomisation,
+    `mjx_reach.randomize`): one env's (a leading batch axis B when batched). A field left None
+    keeps the scene's value, so the program computes only what is varied.
+
+    colour: (2**id_bits, 3) float32, the scene's `colour` table with some rows changed;
+    light_dir: (3,) unit world direction towards the light; ambient, diffuse: (3,) float32;
+    ray_scale: (C,) float32 per camera, tan(fovy / 2) over the scene's (a field of view change
+    scales every pixel ray's x and y).
+    """
+
+    colour: jax.Array | None = None
+    light_dir: jax.Array | None = None
+    ambient: jax.Array | None = None
+    diffuse: jax.Array | None = None
+    ray_scale: jax.Array | None = None
+
+
+def neutral_look(scene: Scene) -> Look:
+    """The scene's own values in every `Look` field: frames equal to `render`'s without one."""
+    return Look(
+        colour=scene.colour,
+        light_dir=jnp.asarray(scene.light_dir, jnp.float32),
+        ambient=scene.ambient,
+        diffuse=scene.diffuse,
+        ray_scale=jnp.ones(len(scene.cam_ids), jnp.float32),
+    )
+
+
+@struct.dataclass
 class Frames:
     """Rendered images of C cameras (a leading batch axis B when batched).
 
@@ -201,8 +231,14 @@ def make_scene(
     )
 
 
-def geom_coefs(scene: Scene, data: mjx.Data) -> tuple[jax.Array, list[list[int]]]:
+def geom_coefs(
+    scene: Scene, data: mjx.Data, light_dir: jax.Array | None = None
+) -> tuple[jax.Array, list[list[int]]]:
     """Per-(camera, geom) constants of the pixel loop, packed into one array.
+
+    Args:
+      scene, data: as `render`; light_dir: (3,) world direction towards the light, None: the
+        scene's.
 
     Returns:
       k: (C, K) float32; slots[g]: the columns of rendered geom g, in the order its test reads
@@ -212,7 +248,7 @@ def geom_coefs(scene: Scene, data: mjx.Data) -> tuple[jax.Array, list[list[int]]
     cids = jnp.asarray(scene.cam_ids)
     r_g, p_g = data.geom_xmat[gids], data.geom_xpos[gids]  # (G, 3, 3), (G, 3)
     r_c, p_c = data.cam_xmat[cids], data.cam_xpos[cids]  # (C, 3, 3), (C, 3)
-    light = jnp.asarray(scene.light_dir, jnp.float32)
+    light = jnp.asarray(scene.light_dir, jnp.float32) if light_dir is None else light_dir
 
     # Geom frame: d_local = M @ d_cam with M = R_g^T R_c; o = camera origin; l = light.
     rel = p_c[:, None, :] - p_g[None, :, :]  # (C, G, 3) geom -> camera, world frame
@@ -263,7 +299,7 @@ def geom_coefs(scene: Scene, data: mjx.Data) -> tuple[jax.Array, list[list[int]]
     return jnp.stack(cols, axis=1), slots
 
 
-def render(scene: Scene, data: mjx.Data) -> Frames:
+def render(scene: Scene, data: mjx.Data, look: Look | None = None) -> Frames:
     """Render the scene's cameras for one env.
 
     Args:
@@ -271,21 +307,32 @@ def render(scene: Scene, data: mjx.Data) -> Frames:
       data: one env's `mjx.Data` with `geom_xpos (ngeom, 3)`, `geom_xmat (ngeom, 3, 3)`,
         `cam_xpos (ncam, 3)`, `cam_xmat (ncam, 3, 3)` up to date (after `mjx.kinematics` and
         `mjx.camlight`, or `mjx.forward`). vmap it for a batch.
+      look: this env's colours, light and fields of view in place of the scene's; None: the
+        scene's (the program is then the one without randomisation).
 
     Returns:
       Frames with rgb (C, H, W, 3) uint8, depth (C, H, W) float32, seg (C, H, W) int32.
     """
-    k, slots = geom_coefs(scene, data)
+    look = Look() if look is None else look
+    k, slots = geom_coefs(scene, data, look.light_dir)
+    rays = (scene.ray_x, scene.ray_y)
+    if look.ray_scale is not None:
+        rays = tuple(r * look.ray_scale[:, None, None] for r in rays)
     # One camera at a time: the loop's output is materialised once, so XLA fuses the whole geom
     # loop into one kernel per camera instead of re-evaluating it inside each output's fusion
     # (depth, seg and 3 rgb channels: 5x the work on CPU).
-    best = jax.lax.map(lambda a: _nearest_key(scene, slots, *a), (k, scene.ray_x, scene.ray_y))
-    return decode_keys(scene, best)
+    best = jax.lax.map(lambda a: _nearest_key(scene, slots, *a), (k, *rays))
+    return decode_keys(scene, best, look)
 
 
-def decode_keys(scene: Scene, best: jax.Array) -> Frames:
+def decode_keys(scene: Scene, best: jax.Array, look: Look | None = None) -> Frames:
     """Frames of packed keys `best` (..., C, H, W) uint32 (any leading axes), as `_nearest_key`
-    makes them; colour and id are gathered once from small tables."""
+    makes them; colour and id are gathered once from small tables. `look` (one env's, so then
+    `best` is (C, H, W); vmap for a batch) replaces the scene's colours and light."""
+    look = Look() if look is None else look
+    colour = scene.colour if look.colour is None else look.colour
+    ambient = scene.ambient if look.ambient is None else look.ambient
+    diffuse = scene.diffuse if look.diffuse is None else look.diffuse
     low, base, shift = key_layout(scene)
     idx = best & ((1 << scene.id_bits) - 1)
     hit_any = idx != (1 << scene.id_bits) - 1
@@ -294,9 +341,9 @@ def decode_keys(scene: Scene, best: jax.Array) -> Frames:
     depth = jnp.where(hit_any, t, scene.zfar)
     lam = ((best >> scene.id_bits) & ((1 << LAM_BITS) - 1)).astype(jnp.float32)
     lam = lam / float((1 << LAM_BITS) - 1)
-    shade = scene.ambient + scene.diffuse * lam[..., None]
+    shade = ambient + diffuse * lam[..., None]
     shade = jnp.where(hit_any[..., None], shade, 1.0)
-    rgb = jnp.clip(scene.colour[idx] * shade, 0.0, 1.0)
+    rgb = jnp.clip(colour[idx] * shade, 0.0, 1.0)
     rgb = (rgb * 255.0 + 0.5).astype(jnp.uint8)
     return Frames(rgb=rgb, depth=depth, seg=scene.seg_ids[idx])
 

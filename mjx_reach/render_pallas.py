@@ -32,6 +32,7 @@ Pallas's interpreter (slow: for tests).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import itertools
 import math
 import warnings
@@ -77,6 +78,7 @@ class _Layout:
     slots: tuple[tuple[int, ...], ...]  # per rendered geom: its `_geom_coefs` columns
     rect_col: tuple[int | None, ...]  # per rendered geom: first of its 4 rectangle columns
     n_cols: int
+    scale_col: int | None = None  # the camera's ray scale (`render.Look.ray_scale`), if varied
 
 
 def _balls(gtype: int, size: tuple[float, float, float]) -> list[tuple[tuple[float, ...], float]]:
@@ -157,16 +159,17 @@ class PallasRenderer:
         self._ball_geom = np.asarray(ball_geom, np.int32)
         self._ball_off = np.asarray(ball_off, np.float32).reshape(-1, 3)
         self._ball_r = np.asarray(ball_r, np.float32)
-        self._layout: _Layout | None = None
+        self._layouts: dict[bool, _Layout] = {}  # by whether the rays are scaled per env
         # jax >= 0.11 warns at every lowering of a Triton pallas_call that the backend is
         # deprecated; that warning only, as a DeprecationWarning.
         warnings.filterwarnings("ignore", message=_TRITON_DEPRECATION, category=DeprecationWarning)
 
     # ---- per-env constants (plain JAX, vmapped over envs) --------------------------------------
 
-    def _rects(self, data: mjx.Data) -> jax.Array:
+    def _rects(self, data: mjx.Data, ray_scale: jax.Array | None = None) -> jax.Array:
         """(C, G, 4) float32 bounding rectangles [u_lo, u_hi, v_lo, v_hi] in pixel coordinates
-        for one env; planes get the whole screen (they are never culled)."""
+        for one env; planes get the whole screen (they are never culled). `ray_scale` (C,):
+        `render.Look.ray_scale` (the focal length is divided by it)."""
         sc = self.scene
         n_geom, n_cam = len(sc.geom_ids), len(sc.cam_ids)
         everywhere = jnp.array([-_BIG, _BIG, -_BIG, _BIG], jnp.float32)
@@ -190,6 +193,8 @@ class PallasRenderer:
 
         (x_lo, x_hi), (y_lo, y_hi) = extent(x), extent(y)
         f = jnp.asarray(self.focal, jnp.float32)[:, None]
+        if ray_scale is not None:
+            f = f / ray_scale[:, None]
         u0, v0 = sc.width / 2 - 0.5, sc.height / 2 - 0.5
         zn = sc.znear * (1.0 - 1e-4)
         nothing = jnp.array([_BIG, -_BIG, _BIG, -_BIG], jnp.float32)
@@ -237,21 +242,31 @@ class PallasRenderer:
             rows.append(rect)
         return jnp.stack(rows, axis=1)
 
-    def constants(self, data: mjx.Data) -> jax.Array:
-        """(B, C, n_cols) float32 kernel constants of a batch of envs."""
+    def constants(
+        self, data: mjx.Data, look: render.Look | None = None
+    ) -> tuple[jax.Array, _Layout]:
+        """(B, C, n_cols) float32 kernel constants of a batch of envs, and their layout.
+
+        `look` (leading axis B): the envs' light directions go into the geom constants, their
+        ray scales (if given) into one more column per camera; its colours are the decode's."""
         sc = self.scene
+        look = render.Look() if look is None else look
+        scaled = look.ray_scale is not None
         found: list = []
 
-        def one(d):
-            k, slots = render.geom_coefs(sc, d)
+        def one(d, look):
+            k, slots = render.geom_coefs(sc, d, look.light_dir)
             found.append(slots)
-            rects = self._rects(d)  # (C, G, 4)
+            rects = self._rects(d, look.ray_scale)  # (C, G, 4)
             culled = [g for g, t in enumerate(sc.geom_type) if t != PLANE]
-            return jnp.concatenate([k, rects[:, culled].reshape(k.shape[0], -1)], axis=1)
+            cols = [k, rects[:, culled].reshape(k.shape[0], -1)]
+            if scaled:
+                cols.append(look.ray_scale[:, None])
+            return jnp.concatenate(cols, axis=1)
 
-        out = jax.vmap(one)(data)
+        out = jax.vmap(one)(data, look)
         slots = found[0]
-        n_k = out.shape[-1] - 4 * sum(t != PLANE for t in sc.geom_type)
+        n_k = out.shape[-1] - 4 * sum(t != PLANE for t in sc.geom_type) - scaled
         rect_col, j = [], 0
         for t in sc.geom_type:
             if t == PLANE:
@@ -259,11 +274,15 @@ class PallasRenderer:
             else:
                 rect_col.append(n_k + 4 * j)
                 j += 1
-        layout = _Layout(tuple(tuple(s) for s in slots), tuple(rect_col), out.shape[-1])
-        if self._layout is not None and self._layout != layout:
+        layout = _Layout(
+            tuple(tuple(s) for s in slots),
+            tuple(rect_col),
+            out.shape[-1],
+            out.shape[-1] - 1 if scaled else None,
+        )
+        if self._layouts.setdefault(scaled, layout) != layout:
             raise AssertionError("kernel constant layout changed between traces")
-        self._layout = layout
-        return out
+        return out, layout
 
     def tests_per_tile(self, data: mjx.Data) -> jax.Array:
         """(B, C, tile rows, tile cols) int32: geoms each program tests (planes included), by
@@ -286,9 +305,9 @@ class PallasRenderer:
 
     # ---- the kernel -----------------------------------------------------------------------------
 
-    def _kernel(self, k_ref, rx_ref, ry_ref, o_ref):
+    def _kernel(self, layout: _Layout, k_ref, rx_ref, ry_ref, o_ref):
         """One (tile col, tile row, env*camera) program: keys of its TH x TW pixels."""
-        sc, layout = self.scene, self._layout
+        sc = self.scene
         th, tw = self.tile
         col_lo = (pl.program_id(0) * tw).astype(jnp.float32)
         row_lo = (pl.program_id(1) * th).astype(jnp.float32)
@@ -305,6 +324,8 @@ class PallasRenderer:
                     & (k_ref[c + 3] >= row_lo)
                 )
         x, y = rx_ref[...], ry_ref[...]  # (TH, TW) camera-frame rays, z = -1
+        if layout.scale_col is not None:  # this env's field of view
+            x, y = x * k_ref[layout.scale_col], y * k_ref[layout.scale_col]
         best = jnp.full((th, tw), KEY_MISS, jnp.int32)
         for g, (gtype, size) in enumerate(zip(sc.geom_type, sc.geom_size, strict=True)):
 
@@ -318,10 +339,10 @@ class PallasRenderer:
                 best = test(best)
         o_ref[...] = best
 
-    def keys(self, data: mjx.Data) -> jax.Array:
+    def keys(self, data: mjx.Data, look: render.Look | None = None) -> jax.Array:
         """(B, C, H, W) int32 keys: `render`'s uint32 packed key ^ 2**31 (a miss: KEY_MISS)."""
         sc = self.scene
-        k = self.constants(data)  # (B, C, n_cols)
+        k, layout = self.constants(data, look)  # (B, C, n_cols)
         n_b, n_c = k.shape[0], k.shape[1]
         n_ty, n_tx = self.n_tiles
         th, tw = self.tile
@@ -329,7 +350,7 @@ class PallasRenderer:
         if interpret is None:
             interpret = jax.default_backend() != "gpu"
         call = pl.pallas_call(
-            self._kernel,
+            functools.partial(self._kernel, layout),
             out_shape=jax.ShapeDtypeStruct((n_b * n_c, n_ty * th, n_tx * tw), jnp.int32),
             grid=(n_tx, n_ty, n_b * n_c),
             in_specs=[
@@ -345,9 +366,13 @@ class PallasRenderer:
         out = call(k.reshape(n_b * n_c, -1), self._ray_x, self._ray_y)
         return out[:, : sc.height, : sc.width].reshape(n_b, n_c, sc.height, sc.width)
 
-    def __call__(self, data: mjx.Data) -> Frames:
-        key = jax.lax.bitcast_convert_type(self.keys(data) ^ _SIGN, jnp.uint32)
-        return render.decode_keys(self.scene, key)
+    def __call__(self, data: mjx.Data, look: render.Look | None = None) -> Frames:
+        """Frames of a batch; `look`: the envs' `render.Look` (leading axis B), None: the
+        scene's."""
+        key = jax.lax.bitcast_convert_type(self.keys(data, look) ^ _SIGN, jnp.uint32)
+        if look is None:
+            return render.decode_keys(self.scene, key)
+        return jax.vmap(functools.partial(render.decode_keys, self.scene))(key, look)
 
 
 def _geom_key(scene: Scene, g: int, gtype: int, size, q, x, y) -> jax.Array:
@@ -377,6 +402,6 @@ def make_renderer(
     height: int,
     cameras: Sequence[str] = DEFAULT_CAMERAS,
     **options,
-) -> Callable[[mjx.Data], Frames]:
+) -> Callable[..., Frames]:
     """`renderers.make_batch_renderer(..., backend="pallas")`; `options`: see `PallasRenderer`."""
     return PallasRenderer(mj_model, width, height, cameras, **options)

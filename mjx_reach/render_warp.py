@@ -1,6 +1,11 @@
 """MJX's Warp batch renderer (`mjx.render_with_segmentation`) behind the `Frames` layout of
 `render.py`: same camera and row order, depth where a geom is hit, geom ids as segmentation.
 Needs `warp-lang` (`pip install -e ".[warp]"`); imported lazily so the package works without.
+
+Warp bakes the model's colours, lights and fields of view into its render context, so it takes
+no per-env `render.Look`: of domain randomisation (`mjx_reach.randomize`) it renders the camera
+pose jitter (the poses it reads from `data`), the distractor ball (a geom of the model, placed in
+`data`) and the image post-process (applied to its frames), and refuses the rest.
 """
 
 from __future__ import annotations
@@ -20,7 +25,7 @@ _WARP_CONTEXTS: list = []
 
 def make_renderer(
     m: mujoco.MjModel, width: int, height: int, batch_size: int, cameras: Sequence[str]
-) -> Callable[[mjx.Data], render.Frames]:
+) -> Callable[..., render.Frames]:
     """MJX's Warp batch renderer, converted to `Frames` (same camera and row order, depth, ids)."""
     try:
         import mujoco.mjx.warp as mjxw
@@ -74,7 +79,12 @@ def make_renderer(
     geom_body = jnp.asarray(m.geom_bodyid)
     reads_quat = hasattr(template._impl, "geom_xquat")
 
-    def fn(data: mjx.Data) -> render.Frames:
+    def fn(data: mjx.Data, look: render.Look | None = None) -> render.Frames:
+        if look is not None:
+            raise NotImplementedError(
+                'backend="warp" renders the model\'s own colours, light and fields of view: it '
+                'takes no per-env render.Look; use backend="jax" or "pallas" to vary them'
+            )
         d = template.replace(
             geom_xpos=data.geom_xpos,
             geom_xmat=data.geom_xmat,

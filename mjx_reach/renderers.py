@@ -2,7 +2,8 @@
 
 "jax" is the pure-JAX caster of `render.py`, "pallas" the same caster as one fused Pallas kernel
 (`render_pallas.py`), "warp" MJX's Warp batch renderer (`render_warp.py`); all three give the
-same `render.Frames` layout.
+same `render.Frames` layout. The JAX and Pallas casters also take a per-env `render.Look`
+(colours, light, fields of view: domain randomisation); Warp does not.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ def make_batch_renderer(
     batch_size: int,
     backend: str = "jax",
     cameras: Sequence[str] = render.DEFAULT_CAMERAS,
-) -> Callable[[mjx.Data], render.Frames]:
+) -> Callable[..., render.Frames]:
     """A renderer for a batch of `batch_size` envs' `mjx.Data` (leading axis B).
 
     Args:
@@ -37,13 +38,20 @@ def make_batch_renderer(
       cameras: camera names, in output order.
 
     Returns:
-      `fn(data) -> Frames` with rgb (B, C, H, W, 3) uint8, depth (B, C, H, W) float32 and
-      seg (B, C, H, W) int32, for batched JAX-impl `mjx.Data` (poses up to date). Not jitted:
-      call it inside your jitted step, or wrap it in `jax.jit`.
+      `fn(data, look=None) -> Frames` with rgb (B, C, H, W, 3) uint8, depth (B, C, H, W)
+      float32 and seg (B, C, H, W) int32, for batched JAX-impl `mjx.Data` (poses up to date)
+      and, for "jax" and "pallas", the envs' `render.Look` (leading axis B; None: the scene's
+      own). Not jitted: call it inside your jitted step, or wrap it in `jax.jit`.
     """
     if backend == "jax":
         scene = render.make_scene(mj_model, width, height, cameras)
-        return jax.vmap(lambda d: render.render(scene, d))
+
+        def fn(data: mjx.Data, look: render.Look | None = None) -> render.Frames:
+            if look is None:
+                return jax.vmap(lambda d: render.render(scene, d))(data)
+            return jax.vmap(lambda d, lk: render.render(scene, d, lk))(data, look)
+
+        return fn
     if backend == "pallas":
         return render_pallas.make_renderer(mj_model, width, height, cameras)
     if backend == "warp":

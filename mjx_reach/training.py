@@ -166,6 +166,12 @@ class Trainer:
             )
         if self.pipeline.contrastive:
             self.curl_config.check_frames(self.env_config.image_size)
+        if self.env_config.randomize.enabled and not self.pipeline.render:
+            raise ValueError(
+                f"randomisation (EnvConfig.randomize, --randomize) changes the camera frames, and "
+                f"the {cfg.pipeline} pipeline sees none: train or evaluate a pipeline that "
+                "renders (image, curl, boxes, pixel), or leave it off"
+            )
         if self.pipeline.detector_mode and self.detector is None:
             raise ValueError(
                 f"the {self.config.pipeline} pipeline needs its detector: load it from "
