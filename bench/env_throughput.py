@@ -8,13 +8,20 @@ OSMesa), with each figure's ratio to that baseline. The baseline line names the 
 drew it; where that is a software rasteriser (Mesa's llvmpipe, as on a machine without a GPU) or
 GL cannot start at all, the ratios are left out: they would measure the rasteriser, not MuJoCo.
 
+`--randomize PRESET` adds, beside each caster (JAX, Pallas), the same env with the frames
+randomised by that preset (`mjx_reach.randomize.PRESETS`) and prints, per env count, each
+randomised rate over its clean one. Warp is left out of it (it cannot vary the colours, light
+or fields of view).
+
     python bench/env_throughput.py --num-envs 16 64            # CPU
     python bench/env_throughput.py --num-envs 256 1024 4096 8192  # GPU
+    python bench/env_throughput.py --num-envs 1024 8192 --randomize default  # GPU
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib.util
 import os
 import time
@@ -26,7 +33,10 @@ import jax.numpy as jnp  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
+from mjx_reach import randomize  # noqa: E402
 from mjx_reach.env import CAMERAS, EnvConfig, ReachEnv, VecReachEnv  # noqa: E402
+
+RANDOMIZED = " + randomize"  # suffix of a randomised column's name
 
 
 def time_mjx(config: EnvConfig, num_envs: int, steps: int, repeats: int) -> tuple[float, float]:
@@ -99,6 +109,11 @@ def main() -> None:
     parser.add_argument("--image-size", type=int, default=64)
     parser.add_argument("--baseline-envs", type=int, default=16)
     parser.add_argument("--baseline-steps", type=int, default=10)
+    parser.add_argument(
+        "--randomize",
+        choices=[p for p in randomize.PRESETS if p != "off"],
+        help="also time each caster with the frames randomised by this preset, and the ratio",
+    )
     args = parser.parse_args()
 
     device = jax.devices()[0]
@@ -134,17 +149,31 @@ def main() -> None:
         )
     else:
         print("warp renderer: skipped (warp-lang is not installed)")
+    if args.randomize:
+        ranges = randomize.PRESETS[args.randomize]
+        print(f"randomize {args.randomize}: {ranges}")
+        for name in [n for n in backends if "caster" in n]:
+            config = dataclasses.replace(backends[name], randomize=ranges)
+            backends = {**backends, name + RANDOMIZED: config}
 
     header = f"{'envs':>6} | " + " | ".join(f"{name:>28}" for name in backends)
     print(header)
     print("-" * len(header))
     for num_envs in args.num_envs:
-        cells = []
-        for config in backends.values():
+        cells, rates = [], {}
+        for name, config in backends.items():
             rate, compile_s = time_mjx(config, num_envs, args.steps, args.repeats)
+            rates[name] = rate
             ratio = f"{rate / baseline:>7.1f}x" if baseline else ""
             cells.append(f"{rate:>11,.0f}/s {ratio} c{compile_s:>4.0f}s")
         print(f"{num_envs:>6} | " + " | ".join(f"{c:>28}" for c in cells), flush=True)
+        costs = [
+            f"{name}: {rates[name + RANDOMIZED] / rates[name]:.3f}x"
+            for name in rates
+            if name + RANDOMIZED in rates
+        ]
+        if costs:
+            print(f"{'':>6}   randomised over clean env steps/s: " + ", ".join(costs), flush=True)
     ratio = ", ratio to the MuJoCo CPU baseline" if baseline else ""
     print(f"cells: env steps/s{ratio}, compile seconds")
 

@@ -277,7 +277,8 @@ class Randomizer:
         row = {g: j for j, g in enumerate(scene.geom_ids)}  # geom id -> colour table row
         self._ball_row = row[m.geom("ball").id]
         self._floor_row = row[m.geom("floor").id]
-        self._distractor_row = row[m.geom(DISTRACTOR).id] if config.distractor else None
+        # The distractor is no robot geom, even where the config leaves it out of the draws.
+        self._distractor_row = row.get(mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, DISTRACTOR))
         self.distractor_mocap = (
             int(m.body_mocapid[m.body(DISTRACTOR).id]) if config.distractor else None
         )

@@ -22,6 +22,9 @@ Conventions (MuJoCo's):
 Shading: `rgb = clip(colour * (ambient + diffuse * max(n . l, 0)))` with `l` the direction towards
 the model's first directional light on the world body and `ambient` the headlight ambient plus the
 lights' ambient. No shadows, no specular, no headlight diffuse. Misses get `BACKGROUND`.
+A `Look` (per env, for domain randomisation: `mjx_reach.randomize`) replaces the colour table,
+the light's direction and intensities, and scales each camera's rays for another field of view;
+without one the program is the one with the scene's constants.
 
 Per pixel and geom the hot loop does the ray's rotation into the geom frame (6 FMAs: the
 direction's camera z is the constant -1), the closed-form test, and one integer `min` of a packed

@@ -10,7 +10,10 @@ Per (env, camera) the kernel reads one row of float32 constants, by scalar loads
 - the `(C, K)` array of `render.geom_coefs` (vmapped over envs, outside the kernel): each geom's
   `M = R_geom^T R_cam`, camera origin and light in the geom frame, offsets;
 - 4 more columns per geom other than a plane: the screen-space bounding rectangle of the geom in
-  pixel coordinates `[u_lo, u_hi, v_lo, v_hi]` (column u, row v of pixel centres).
+  pixel coordinates `[u_lo, u_hi, v_lo, v_hi]` (column u, row v of pixel centres);
+- with a per-env `render.Look` that varies the field of view, one more: the camera's ray scale,
+  which the kernel multiplies its rays by (the look's light is in the geom constants already, its
+  colours in the decode).
 
 Culling: a program skips a geom (a real branch, `lax.cond` -> `scf.if`, uniform over the
 program so no divergence) when that rectangle misses its tile. The rectangle bounds the convex
