@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import statistics
 from collections.abc import Iterable
 from typing import Literal
 
@@ -54,6 +55,13 @@ DISTRACTOR_RGB = (0.1, 0.6, 0.15)
 DISTRACTOR_TRIES = 8
 """The distractor is the farthest from the ball of this many uniform draws in the target box."""
 
+# The standard normal's quantiles at the midpoints of 256 equal-probability bins, scaled to unit
+# variance: a random byte indexes a Gaussian draw, 4 per 32 random bits and no erfinv (the
+# noise's cost is its random bits: a normal draw takes 32 of them; the frames are uint8 anyway).
+_NORMAL_BYTES = np.asarray(
+    [statistics.NormalDist().inv_cdf((i + 0.5) / 256) for i in range(256)], np.float64
+)
+_NORMAL_BYTES = (_NORMAL_BYTES / _NORMAL_BYTES.std()).astype(np.float32)
 # Each draw's `fold_in` index is its place here, fixed, so no draw depends on which others run.
 _DRAWS = (
     "ball", "robot", "floor", "distractor", "light_dir", "diffuse", "ambient", "camera_pos",
@@ -88,7 +96,7 @@ class RandomizeConfig:
     """Degrees: each camera's vertical field of view plus U(-a, a)."""
     noise: float = 0.0
     """Gaussian pixel noise of standard deviation U(0, a) per episode (in units of the full
-    intensity range), a fresh pattern every step."""
+    intensity range; drawn at 256 equal-probability levels), a fresh pattern every step."""
     brightness: float = 0.0
     """Half-width of an offset added to every pixel (in units of the full intensity range)."""
     contrast: float = 0.0
@@ -392,5 +400,13 @@ class Randomizer:
         std, brightness, contrast = draws.image[0], draws.image[1], draws.image[2]
         x = (rgb.astype(jnp.float32) / 255.0 - 0.5) * contrast + (0.5 + brightness)
         if draws.noise_key is not None:
-            x = x + std * jax.random.normal(jax.random.fold_in(draws.noise_key, step), x.shape)
+            x = x + std * _normal_bytes(jax.random.fold_in(draws.noise_key, step), x.shape)
         return (jnp.clip(x, 0.0, 1.0) * 255.0 + 0.5).astype(jnp.uint8)
+
+
+def _normal_bytes(key: jax.Array, shape: tuple[int, ...]) -> jax.Array:
+    """Standard normal noise of `shape`, float32, at one random byte per value (`_NORMAL_BYTES`)."""
+    n = math.prod(shape)
+    words = jax.random.bits(key, (-(-n // 4),), jnp.uint32)
+    index = jax.lax.bitcast_convert_type(words, jnp.uint8).reshape(-1)[:n]
+    return jnp.asarray(_NORMAL_BYTES)[index].reshape(shape)

@@ -291,6 +291,9 @@ def test_image_post_process(model, scene, draws, clean):
     assert frames[0].dtype == np.uint8
     np.testing.assert_array_equal(frames[0], frames[1])  # the same step, the same noise
     assert np.mean(frames[0] != frames[2]) > 0.3  # a fresh pattern each step
+    inside = (clean.rgb > 40) & (clean.rgb < 215)  # no clipping at 3 standard deviations
+    error = frames[0][inside].astype(np.float32) - clean.rgb[inside]
+    assert abs(error.mean()) < 0.3 and abs(error.std() / (0.03 * 255) - 1) < 0.05
 
 
 def test_pallas_agrees_with_jax_under_randomisation(model, scene, states, draws, looked):
