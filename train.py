@@ -450,11 +450,12 @@ def evaluate(args: EvalArgs) -> None:
         # Trained on a GPU: the JAX caster draws the same frames here.
         env_config = dataclasses.replace(trainer.env_config, render_backend="jax")
         trainer = dataclasses.replace(trainer, env_config=env_config)
+    # Checked now, used after the restore (the saved env states hold the run's own draws).
+    evaluated = dataclasses.replace(trainer, env_config=eval_env_config(args, trainer.env_config))
     abstract = checkpoint.abstract_state(jax.eval_shape(trainer.init, jax.random.key(0)))
     state, _, step = checkpoint.restore(ckpt_dir, abstract, args.step)
+    trainer = evaluated
     agent, keys = state.agent, trainer.pipeline.obs_keys
-    # After the restore: the saved env states hold the run's own draws, if any.
-    trainer = dataclasses.replace(trainer, env_config=eval_env_config(args, trainer.env_config))
 
     num_envs = min(args.episodes, 1000)
     vec = trainer.make_vec(num_envs)

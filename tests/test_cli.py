@@ -8,6 +8,7 @@ tests are about the shell; tests/test_training.py covers learning.
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import json
 import shutil
@@ -17,7 +18,7 @@ from pathlib import Path
 import jax
 import pytest
 
-from mjx_reach import runs
+from mjx_reach import randomize, runs
 from mjx_reach.detector.config import ModelConfig
 from mjx_reach.detector.model import Detector, init_params
 from mjx_reach.detector.saved import save_detector
@@ -109,6 +110,8 @@ def _broken_copy(run: Path, dest: Path) -> tuple[Path, Path]:
             ["--pipeline", "pixel", "--detector", "no_detector_here"],
             ["no_detector_here", "python -m mjx_reach.detector train"],
         ),
+        (["--randomize", "default"], ["--randomize", "state pipeline"]),
+        (["--pipeline", "curl", "--randomize", "default", "--randomize-scale", "-1"], ["scale"]),
     ],
 )
 def test_train_rejects_bad_values(capsys, tmp_path, flags, words):
@@ -155,6 +158,23 @@ def test_behaviour_cloning_lowers_the_entropy_target_unless_given(flags, target)
     args = train.TrainArgs(demos=4, demo_mode="separate", **flags)
     _, _, sac_config = train.build_configs(args)
     assert sac_config.target_entropy == target
+
+
+def test_randomize_flags_give_the_env_its_ranges():
+    args = train.TrainArgs(pipeline="curl", randomize="default", randomize_scale=1.5)
+    _, env_config, _ = train.build_configs(args)
+    assert env_config.randomize == randomize.PRESETS["default"].scaled(1.5)
+    clean = train.eval_env_config(train.EvalArgs(checkpoint=Path("run")), env_config)
+    assert clean == dataclasses.replace(env_config, randomize=randomize.RandomizeConfig())
+    light = train.EvalArgs(checkpoint=Path("run"), randomize="train", randomize_only=("light",))
+    assert train.eval_env_config(light, env_config).randomize == env_config.randomize.only(
+        ["light"]
+    )
+
+
+def test_eval_under_randomisation_needs_frames(capsys, tiny_run):
+    code, _, err = cli(capsys, "eval", "--checkpoint", tiny_run, "--randomize", "default")
+    assert_user_error(code, err, "--randomize", "state pipeline")
 
 
 def test_train_rejects_unknown_pipeline(capsys):
