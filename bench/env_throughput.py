@@ -7,6 +7,8 @@ the same scene stepped by MuJoCo on the CPU and drawn by `mujoco.Renderer` (one 
 OSMesa), with each figure's ratio to that baseline. The baseline line names the GL renderer that
 drew it; where that is a software rasteriser (Mesa's llvmpipe, as on a machine without a GPU) or
 GL cannot start at all, the ratios are left out: they would measure the rasteriser, not MuJoCo.
+Each column is compiled first, then the timed scans go round robin over the columns (the best of
+`--repeats` kept for each), so a load that drifts during the run reaches every column alike.
 
 `--randomize PRESET` adds, beside each caster (JAX, Pallas), the same env with the frames
 randomised by that preset (`mjx_reach.randomize.PRESETS`) and prints, per env count, each
@@ -25,6 +27,7 @@ import dataclasses
 import importlib.util
 import os
 import time
+from collections.abc import Callable
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -39,8 +42,9 @@ from mjx_reach.env import CAMERAS, EnvConfig, ReachEnv, VecReachEnv  # noqa: E40
 RANDOMIZED = " + randomize"  # suffix of a randomised column's name
 
 
-def time_mjx(config: EnvConfig, num_envs: int, steps: int, repeats: int) -> tuple[float, float]:
-    """(env steps/s, compile s) of `steps` batched env steps as one jitted `lax.scan`."""
+def compile_mjx(config: EnvConfig, num_envs: int, steps: int) -> tuple[Callable[[], float], float]:
+    """(one timed scan -> its seconds, compile s) of `steps` batched env steps as one jitted
+    `lax.scan`; each call continues from the last one's state."""
     venv = VecReachEnv(ReachEnv(config), num_envs)
 
     def rollout(state, key):
@@ -58,12 +62,15 @@ def time_mjx(config: EnvConfig, num_envs: int, steps: int, repeats: int) -> tupl
     start = time.perf_counter()
     state, _ = jax.block_until_ready(rollout(state, jax.random.key(1)))
     compile_s = time.perf_counter() - start
-    best = float("inf")
-    for i in range(repeats):
+    calls = iter(range(2, 2**31))
+
+    def timed() -> float:
+        nonlocal state
         start = time.perf_counter()
-        state, _ = jax.block_until_ready(rollout(state, jax.random.key(2 + i)))
-        best = min(best, time.perf_counter() - start)
-    return num_envs * steps / best, compile_s
+        state, _ = jax.block_until_ready(rollout(state, jax.random.key(next(calls))))
+        return time.perf_counter() - start
+
+    return timed, compile_s
 
 
 SOFTWARE_GL = ("llvmpipe", "softpipe", "swrast")  # Mesa's CPU rasterisers
@@ -160,10 +167,16 @@ def main() -> None:
     print(header)
     print("-" * len(header))
     for num_envs in args.num_envs:
+        runs = {name: compile_mjx(c, num_envs, args.steps) for name, c in backends.items()}
+        # Round robin over the columns, the best scan of each kept: a load that drifts during
+        # the run (a shared machine) reaches every column alike, and so their ratios.
+        best = dict.fromkeys(runs, float("inf"))
+        for _ in range(args.repeats):
+            for name, (timed, _) in runs.items():
+                best[name] = min(best[name], timed())
         cells, rates = [], {}
-        for name, config in backends.items():
-            rate, compile_s = time_mjx(config, num_envs, args.steps, args.repeats)
-            rates[name] = rate
+        for name, (_, compile_s) in runs.items():
+            rate = rates[name] = num_envs * args.steps / best[name]
             ratio = f"{rate / baseline:>7.1f}x" if baseline else ""
             cells.append(f"{rate:>11,.0f}/s {ratio} c{compile_s:>4.0f}s")
         print(f"{num_envs:>6} | " + " | ".join(f"{c:>28}" for c in cells), flush=True)
