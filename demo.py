@@ -27,6 +27,23 @@ def frames_strip(pixels: np.ndarray, steps: list[int], scale: int) -> Image.Imag
     )
 
 
+def shown_episode(reached: np.ndarray, to_reach: np.ndarray, steps: int) -> tuple[int, int]:
+    """The env whose first episode to show and its last frame: the reach of median length, up
+    to the frame where the tip is at the ball (a ball sampled near the tip is reached in a few
+    steps, and a strip of those shows no reach); env 0's whole episode if none reached.
+
+    Args:
+        reached, to_reach: (B,) of `expert.first_episode_stats`.
+        steps: frames recorded per env.
+    """
+    if not reached.any():
+        return 0, steps - 1
+    hits = np.flatnonzero(reached)
+    env = int(hits[np.argsort(to_reach[hits], kind="stable")[len(hits) // 2]])
+    # Frame t is the state before action t, so the reached state is frame `to_reach`.
+    return env, min(int(to_reach[env]), steps - 1)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--num-envs", type=int, default=16, help="envs stepped together")
@@ -55,8 +72,8 @@ def main() -> None:
 
     reached, to_reach = expert.first_episode_stats(traj)
     reached, to_reach = np.asarray(reached), np.asarray(to_reach)
-    pixels = np.asarray(traj.obs["pixels"][:, 0])  # env 0: (T, C, H, W, 3)
-    last = int(to_reach[0]) - 1 if reached[0] else steps - 1
+    env, last = shown_episode(reached, to_reach, steps)
+    pixels = np.asarray(traj.obs["pixels"][:, env])  # (T, C, H, W, 3)
     shown = sorted({int(t) for t in np.linspace(0, last, min(6, last + 1)).round()})
     frames_strip(pixels, shown, max(1, 256 // args.image_size)).save(args.out)
 
@@ -70,7 +87,11 @@ def main() -> None:
         f"throughput: {rate:,.0f} env steps/s (physics + 2 cameras {args.image_size}x"
         f"{args.image_size} + expert), compile {compile_s:.1f} s"
     )
-    print(f"wrote {args.out}: front (top) and wrist (bottom) cameras of env 0 at steps {shown}")
+    how = f"reached in {to_reach[env]} steps, the median" if reached[env] else "no env reached"
+    print(
+        f"wrote {args.out}: front (top) and wrist (bottom) cameras of env {env} ({how}) at steps "
+        f"{shown}"
+    )
 
 
 if __name__ == "__main__":

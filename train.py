@@ -65,6 +65,10 @@ class TrainArgs:
     episodes: int | None = None
     """Finished episodes (all envs together) to train for; default 2000 (on --resume: the saved
     run's target)."""
+    eval_episodes: int = 256
+    """Fresh episodes of the greedy policy (tanh of the mean action, what `train.py eval` and
+    `export` run) scored at the end of the run, beside the training success of the sampled
+    policy; 0: none."""
     demos: int = 0
     """Expert episodes recorded into the replay buffer before training (the paper's imitation)."""
     demo_mode: Literal["prefill", "separate"] = "prefill"
@@ -144,8 +148,9 @@ class EvalArgs:
     """Write the front and wrist cameras of one episode to this .mp4 (or .gif)."""
     overwrite: bool = False
     """Replace an existing --video file."""
-    seed: int = 1_000_003
-    """PRNG seed of the evaluation episodes (different from training's by default)."""
+    seed: int = evaluation.EVAL_SEED
+    """PRNG seed of the evaluation episodes (apart from training's; the end of every training
+    run evaluates on the episodes of this default)."""
     compile_cache: bool = True
     """Keep compiled programs in JAX's persistent cache, so a second run of the same
     configuration skips compiling: in $MJX_REACH_COMPILE_CACHE, else ~/.cache/mjx_reach/jax
@@ -183,6 +188,8 @@ def build_configs(args: TrainArgs) -> tuple[training.TrainConfig, EnvConfig, sac
         raise ValueError(f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
     if args.keep_checkpoints < 1:
         raise ValueError(f"--keep-checkpoints must be >= 1, got {args.keep_checkpoints}")
+    if args.eval_episodes < 0:
+        raise ValueError(f"--eval-episodes must be >= 0, got {args.eval_episodes}")
     sac_config = runs.sac_config(
         args.pipeline,
         args.reward,
@@ -225,8 +232,8 @@ def check_finite(metrics: dict[str, float], epoch: int, saver: checkpoint.Checkp
 
 
 RESUME_FLAGS = frozenset(
-    ("resume", "logdir", "overwrite", "episodes", "devices", "distributed", "checkpoint_every",
-     "keep_checkpoints", "compile_cache")
+    ("resume", "logdir", "overwrite", "episodes", "eval_episodes", "devices", "distributed",
+     "checkpoint_every", "keep_checkpoints", "compile_cache")
 )  # fmt: skip
 """The flags that apply to a resumed run; the others are fixed by its saved config."""
 
@@ -250,9 +257,9 @@ def train(args: TrainArgs, given: frozenset[str] = frozenset()) -> None:
         flags = ", ".join(f"--{n.replace('_', '-')}" for n in sorted(given - RESUME_FLAGS))
         raise ValueError(
             f"--resume continues the run in {args.logdir} with the config it was saved with, so "
-            f"{flags} would not apply. Fix: drop them (a resumed run takes --episodes, --devices, "
-            "--checkpoint-every, --keep-checkpoints and --no-compile-cache), or start a new run "
-            "in another --logdir."
+            f"{flags} would not apply. Fix: drop them (a resumed run takes --episodes, "
+            "--eval-episodes, --devices, --checkpoint-every, --keep-checkpoints and "
+            "--no-compile-cache), or start a new run in another --logdir."
         )
     if args.compile_cache:
         compilation.enable_cache()
@@ -285,6 +292,8 @@ def run(args: TrainArgs, mesh: jax.sharding.Mesh, fresh: training.Trainer | None
     ckpt_dir = checkpoint.checkpoint_dir(logdir)
 
     if args.resume:
+        for folder in checkpoint.remove_unfinished_saves(ckpt_dir):
+            print(f"removed {folder}: a save that never finished (the run was killed in it)")
         trainer = runs.trainer_from_json(checkpoint.load_config(ckpt_dir), logdir)
         if args.episodes is not None:
             trainer = dataclasses.replace(
@@ -374,45 +383,77 @@ def run(args: TrainArgs, mesh: jax.sharding.Mesh, fresh: training.Trainer | None
             metrics["perf/demos_s"] = demos_s
             metrics["perf/learning_s"] = learning_s
             logger.log(int(metrics["env_steps"]), metrics)
-            done_now = int(metrics["episodes"])
-            bar.update(min(done_now, cfg.episodes) - min(finished, cfg.episodes))
-            finished = done_now
+            finished = int(metrics["episodes"])
+            last = finished >= cfg.episodes
+            # One draw per epoch, and the last one only by `close` (update, set_postfix and close
+            # each drew the full bar: three lines at 100% where the output is not a terminal).
+            bar.n = min(finished, cfg.episodes)
             bar.set_postfix(
                 success=f"{metrics['episode/success_rate']:.1%}",
                 dist=f"{metrics['episode/final_distance']:.3f}",
                 sps=f"{metrics['perf/env_steps_per_s']:,.0f}",
+                refresh=not last,
             )
-            last = finished >= cfg.episodes
             if last or (args.checkpoint_every and epoch % args.checkpoint_every == 0):
                 saver.save(epoch, state, config_json)
+        bar.close()  # drawn at 100% before the evaluation runs
+
+        # The saved policy's own figure: greedy, on episodes no run trained on.
+        tick, compiled_before = time.perf_counter(), compilation.compile_stats()
+        greedy = {}
+        if args.eval_episodes:
+            eval_key = jax.random.key(evaluation.EVAL_SEED)
+            greedy = greedy_evaluation(trainer, state.agent, args.eval_episodes, eval_key)
+            logger.log(int(metrics["env_steps"]), greedy)
+        eval_s = (
+            time.perf_counter() - tick - (compilation.compile_stats() - compiled_before).seconds
+        )
 
     plot = logs.plot_success(
         logdir / "metrics.csv",
         logdir / "success.png",
+        y="episode/success_rate",
         title=f"{cfg.pipeline} pipeline, {trainer.env_config.reward} reward",
     )
     compiled = compilation.compile_stats() - compiled_at_start
     wall = time.perf_counter() - start
+    evaluated = ""
+    if greedy:
+        evaluated = (
+            f"; greedy evaluation on {args.eval_episodes} fresh episodes "
+            f"{greedy['eval/success_rate']:.1%}, final distance "
+            f"{greedy['eval/final_distance']:.3f} m"
+        )
     print(
-        f"done: {finished} episodes in {wall:.0f} s; success rate over the last "
-        f"{min(finished, cfg.success_window)} episodes {metrics['episode/success_rate']:.1%}, "
-        f"final distance {metrics['episode/final_distance']:.3f} m"
+        f"done: {finished} episodes in {wall:.0f} s; training success (sampled policy, last "
+        f"{min(finished, cfg.success_window)} episodes) {metrics['episode/success_rate']:.1%}, "
+        f"final distance {metrics['episode/final_distance']:.3f} m{evaluated}"
     )
     print(
         f"time: compile {compiled.seconds:.0f} s ({compiled.cache_hits} programs from the "
         f"compile cache, {compiled.cache_writes} added), demos {demos_s:.0f} s, "
-        f"learning {learning_s:.0f} s"
+        f"learning {learning_s:.0f} s, evaluation {eval_s:.0f} s"
     )
     print(f"checkpoints in {ckpt_dir}, metrics in {logdir / 'metrics.csv'}, plot {plot}")
 
 
+def greedy_evaluation(
+    trainer: training.Trainer, agent: sac.SACState, episodes: int, key: jax.Array
+) -> dict[str, float]:
+    """`evaluation.evaluate_agent` of the greedy policy, compiled with the agent as an argument
+    (not a constant baked into the program), as host floats."""
+    run = jax.jit(lambda agent, key: evaluation.evaluate_agent(trainer, agent, episodes, key))
+    return {k: float(v) for k, v in jax.device_get(run(agent, key)).items()}
+
+
 def evaluate(args: EvalArgs) -> None:
+    # Every argument is checked before a checkpoint is read or an episode run.
     if args.episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
+    if args.video is not None:
+        logs.check_output_file(args.video, "--video", args.overwrite, logs.VIDEO_SUFFIXES)
     if args.compile_cache:
         compilation.enable_cache()
-    if args.video is not None and args.video.exists() and not args.overwrite:
-        raise FileExistsError(f"--video {args.video} exists; pass --overwrite to replace it")
     ckpt_dir = args.checkpoint
     if (ckpt_dir / checkpoint.CHECKPOINT_SUBDIR).is_dir():
         ckpt_dir = ckpt_dir / checkpoint.CHECKPOINT_SUBDIR
@@ -423,31 +464,24 @@ def evaluate(args: EvalArgs) -> None:
         trainer = dataclasses.replace(trainer, env_config=env_config)
     abstract = checkpoint.abstract_state(jax.eval_shape(trainer.init, jax.random.key(0)))
     state, _, step = checkpoint.restore(ckpt_dir, abstract, args.step)
-    agent, keys = state.agent, trainer.pipeline.obs_keys
+    agent = state.agent
 
-    num_envs = min(args.episodes, 1000)
-    vec = trainer.make_vec(num_envs)
-    # The agent is an argument, not a constant baked into the compiled evaluation.
-    run = jax.jit(
-        lambda agent, key: evaluation.make_evaluate(vec, sac.make_policy(agent, keys))(key)
-    )
-    outputs, key = [], jax.random.key(args.seed)
-    for _ in range(math.ceil(args.episodes / num_envs)):
-        key, sub = jax.random.split(key)
-        outputs.append(jax.device_get(run(agent, sub)))
-    result = evaluation.summarise(outputs, args.episodes)
+    episodes_key, video_key = jax.random.split(jax.random.key(args.seed))
+    result = greedy_evaluation(trainer, agent, args.episodes, episodes_key)
     print(
-        f"checkpoint {ckpt_dir} (epoch {step}): success rate {result.success_rate:.1%} over "
-        f"{result.episodes} episodes, mean final distance {result.mean_final_distance:.3f} m"
+        f"checkpoint {ckpt_dir} (epoch {step}): greedy success rate "
+        f"{result['eval/success_rate']:.1%} over {args.episodes} episodes, mean final distance "
+        f"{result['eval/final_distance']:.3f} m"
     )
     if args.video is not None:
         if trainer.pipeline.render:  # the pipeline's own env, detector wrapper included
             video_vec = trainer.make_vec(1)
         else:
-            video_vec = VecReachEnv(ReachEnv(dataclasses.replace(vec.env.config, render=True)), 1)
-        policy = sac.make_policy(agent, keys)
-        frames = jax.jit(evaluation.make_evaluate(video_vec, policy, record_frames=True))(key)
-        frames = frames["pixels"]
+            env_config = dataclasses.replace(trainer.make_env().config, render=True)
+            video_vec = VecReachEnv(ReachEnv(env_config), 1)
+        policy = sac.make_policy(agent, trainer.pipeline.obs_keys)
+        record = evaluation.make_evaluate(video_vec, policy, record_frames=True)
+        frames = jax.jit(record)(video_key)["pixels"]
         path = logs.write_video(np.asarray(frames[:, 0]), args.video)
         print(f"wrote {path}: front | wrist cameras of one episode")
 
@@ -467,6 +501,13 @@ DEBUG_VARIABLE = "MJX_REACH_DEBUG"
 """Set (to anything) to see the traceback of a user error instead of its one line."""
 
 
+SUBCOMMANDS = """\
+Other commands (each with its own --help):
+  train.py eval --checkpoint RUN     score a saved run's greedy policy on fresh episodes
+  train.py export --checkpoint RUN --out policy.npz   write it for NumPy alone"""
+"""The `eval` and `export` subcommands, as `python train.py --help` lists them."""
+
+
 def main(argv: list[str]) -> int:
     try:
         if argv[:1] == ["eval"]:
@@ -474,7 +515,9 @@ def main(argv: list[str]) -> int:
         elif argv[:1] == ["export"]:
             export_policy(tyro.cli(ExportArgs, args=argv[1:], prog="train.py export"))
         else:
-            train(tyro.cli(TrainArgs, args=argv, prog="train.py"), given_flags(argv))
+            description = f"{TrainArgs.__doc__}\n\n{SUBCOMMANDS}"
+            args = tyro.cli(TrainArgs, args=argv, prog="train.py", description=description)
+            train(args, given_flags(argv))
     except (ValueError, FileExistsError, FloatingPointError, checkpoint.CheckpointError) as e:
         if os.environ.get(DEBUG_VARIABLE):
             raise

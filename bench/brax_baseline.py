@@ -244,6 +244,9 @@ def report_ours(path: str, target: float) -> None:
     """The first row of a `train.py` `metrics.csv` at `target`, and its last row."""
     with open(path) as f:
         rows = list(csv.DictReader(f))
+    # The epochs' rows; the greedy evaluation at the end of the run is a row of its own.
+    greedy = next((float(r["eval/success_rate"]) for r in rows if r.get("eval/success_rate")), None)
+    rows = [r for r in rows if r.get("episode/success_rate")]
     hit = next((r for r in rows if float(r["episode/success_rate"]) >= target), None)
 
     def figures(row):
@@ -258,6 +261,7 @@ def report_ours(path: str, target: float) -> None:
         target=target,
         at_target=figures(hit),
         last=figures(rows[-1]),
+        greedy_eval_success=greedy,
     )
 
 

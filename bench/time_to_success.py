@@ -1,6 +1,7 @@
 """Table of where each run's time went, from the CSVs and times.txt that a GPU script left in a
-folder: process wall clock, compile, demos, learning, and the wall clock and episodes at which
-the success rate over the last 1,000 episodes first reached 95%.
+folder: process wall clock, compile, demos, learning, the wall clock and episodes at which the
+training success rate (sampled policy, last 1,000 episodes) first reached 95%, its final value,
+and the greedy evaluation at the end of the run.
 
     python bench/time_to_success.py DIR
 """
@@ -20,11 +21,14 @@ def main(folder: Path) -> None:
         times = dict(line.split() for line in (folder / "times.txt").read_text().splitlines())
     print(
         f"{'run':<12} {'process s':>9} {'compile s':>9} {'hits':>5} {'demos s':>7} "
-        f"{'learning s':>10} {'to 95% s':>8} {'episodes':>8} {'final':>6}"
+        f"{'learning s':>10} {'to 95% s':>8} {'episodes':>8} {'final':>6} {'greedy':>6}"
     )
     for name in sorted(set(times) | {p.stem for p in folder.glob("*.csv")}):
         path = folder / f"{name}.csv"
         rows = list(csv.DictReader(path.open())) if path.exists() else []
+        # The epochs' rows; the greedy evaluation's is apart (one row, after them).
+        greedy = next((r for r in rows if r.get("eval/success_rate")), {})
+        rows = [r for r in rows if r.get("episode/success_rate")]
         hit = next((r for r in rows if float(r["episode/success_rate"]) >= TARGET), None)
         last = rows[-1] if rows else {}
 
@@ -35,7 +39,8 @@ def main(folder: Path) -> None:
             f"{name:<12} {float(times.get(name, 'nan')):>9.0f} {cell(last, 'perf/compile_s'):>9} "
             f"{cell(last, 'perf/compile_cache_hits'):>5} {cell(last, 'perf/demos_s'):>7} "
             f"{cell(last, 'perf/learning_s'):>10} {cell(hit, 'perf/wall_clock_s'):>8} "
-            f"{cell(hit, 'episodes'):>8} {cell(last, 'episode/success_rate', '{:.1%}'):>6}"
+            f"{cell(hit, 'episodes'):>8} {cell(last, 'episode/success_rate', '{:.1%}'):>6} "
+            f"{cell(greedy, 'eval/success_rate', '{:.1%}'):>6}"
         )
 
 

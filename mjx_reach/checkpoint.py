@@ -36,6 +36,7 @@ import json
 import logging
 import math
 import os
+import shutil
 import sys
 import typing
 from collections.abc import Mapping
@@ -211,6 +212,19 @@ def latest_step(directory: PathLike) -> int | None:
         manager.close()
 
 
+def remove_unfinished_saves(directory: PathLike) -> list[Path]:
+    """Delete the temporary folders of saves that never finished (a run killed while saving
+    leaves `<step>.orbax-checkpoint-tmp-*`, which no restore reads): only what Orbax itself
+    names temporary, nothing else. Returns what was deleted (none: no such directory)."""
+    path = Path(directory).absolute()
+    if not path.is_dir():
+        return []
+    unfinished = [path / name for name in sorted(ocp.path.step.tmp_checkpoints(path))]
+    for folder in unfinished:
+        shutil.rmtree(folder)
+    return unfinished
+
+
 def load_config(directory: PathLike, step: int | None = None) -> dict[str, Any]:
     """Only the config dict saved with checkpoint `step` (default: the latest).
 
@@ -329,9 +343,9 @@ def _find_step(directory: PathLike, step: int | None) -> tuple[Path, int]:
     path = Path(directory).absolute()
     if not path.is_dir():
         raise CheckpointError(
-            f"Checkpoint directory {path} does not exist. Fix: pass the run's checkpoint "
-            f"directory, <logdir>/{CHECKPOINT_SUBDIR} (checkpoint_dir(logdir)), of a run that "
-            "has saved at least once."
+            f"Checkpoint directory {path} does not exist. Fix: pass the run directory of a run "
+            f"that has saved at least once (train.py's --checkpoint takes it or its "
+            f"{CHECKPOINT_SUBDIR}/ folder; in code, checkpoint_dir(logdir))."
         )
     manager = _reader(path)
     try:
@@ -355,18 +369,21 @@ def _find_step(directory: PathLike, step: int | None) -> tuple[Path, int]:
     if step not in steps:
         raise CheckpointError(
             f"No checkpoint for step {step} in {path}; it holds steps {steps}. Fix: pass one of "
-            "them, or step=None for the latest."
+            "them as --step (step=...), or leave --step out (step=None) for the latest."
         )
     return path, step
 
 
 def _corrupt(path: Path, step: int, steps: list[int], what: str, e: Exception) -> CheckpointError:
     older = [s for s in steps if s < step]
-    fallback = f" or restore step={older[-1]}" if older else ""
+    fallback = ""
+    if older:  # eval and export read an older step without deleting anything
+        last = older[-1]
+        fallback = f", step {last} (eval and export take --step {last}; step={last} in code)"
     return CheckpointError(
         f"Checkpoint {path / str(step)} is corrupt or incomplete: reading {what} failed "
-        f"({_describe(e)}). Fix: delete {path / str(step)}{fallback} to go back to the previous "
-        "checkpoint, or retrain."
+        f"({_describe(e)}). Fix: delete {path / str(step)} to go back to the previous "
+        f"checkpoint{fallback}, or retrain."
     )
 
 
@@ -408,8 +425,8 @@ def _raise_if_differ(path: Path, step: int, stored: dict, target: dict) -> None:
     raise CheckpointError(
         f"Checkpoint {path / str(step)} does not match the abstract target; "
         + "; ".join(parts)
-        + ". Fix: build the abstract state from the config saved with it "
-        "(load_config(directory, step)) with the same code version, or start a new run."
+        + ". Fix: use the mjx_reach version that saved it, or start a new run; in code, build "
+        "the abstract state from the config saved with it (load_config(directory, step))."
     )
 
 

@@ -44,6 +44,11 @@ from mjx_reach import networks, sac
 Metrics = dict[str, jax.Array]
 
 
+def _named(field: str) -> str:
+    """A `CurlConfig` field as train.py's flag and its Python name, for error messages."""
+    return f"--curl.{field.replace('_', '-')} (CurlConfig.{field})"
+
+
 @dataclasses.dataclass(frozen=True)
 class CurlConfig:
     """CURL encoder, augmentation and contrastive update. Frozen and JSON-able (checkpoints)."""
@@ -68,18 +73,18 @@ class CurlConfig:
 
     def __post_init__(self) -> None:
         if self.encoder not in ("paper", "curl"):
-            raise ValueError(f"encoder must be 'paper' or 'curl', got {self.encoder!r}")
+            raise ValueError(f"{_named('encoder')} must be 'paper' or 'curl', got {self.encoder!r}")
         for name in ("num_filters", "latent_dim"):
             if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+                raise ValueError(f"{_named(name)} must be >= 1, got {getattr(self, name)}")
         if self.pad < 0:
-            raise ValueError(f"pad must be >= 0, got {self.pad}")
+            raise ValueError(f"{_named('pad')} must be >= 0, got {self.pad}")
         if self.crop_size is not None and self.crop_size < 1:
-            raise ValueError(f"crop_size must be >= 1 or None, got {self.crop_size}")
+            raise ValueError(f"{_named('crop_size')} must be >= 1 or None, got {self.crop_size}")
         if not 0.0 < self.key_tau <= 1.0:
-            raise ValueError(f"key_tau must be in (0, 1], got {self.key_tau}")
+            raise ValueError(f"{_named('key_tau')} must be in (0, 1], got {self.key_tau}")
         if self.lr <= 0:
-            raise ValueError(f"lr must be > 0, got {self.lr}")
+            raise ValueError(f"{_named('lr')} must be > 0, got {self.lr}")
 
     @property
     def strides(self) -> tuple[int, ...]:
@@ -91,7 +96,8 @@ class CurlConfig:
         size = image_size if self.crop_size is None else self.crop_size
         if size > image_size:
             raise ValueError(
-                f"curl crop_size {size} must be <= the {image_size} px frames (pad {self.pad})"
+                f"{_named('crop_size')} {size} must be <= the {image_size} px frames "
+                f"(pad {self.pad})"
             )
         for stride in self.strides:
             size = (size - 3) // stride + 1

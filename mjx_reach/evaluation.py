@@ -3,18 +3,29 @@
 A policy is anything with Brax's signature `(obs, key) -> (action, extras)`: the project's SAC
 (`sac.make_policy`) or a Brax-trained one (`make_policy(params, deterministic=True)` of
 `brax.training.agents.ppo.train`), so both are scored by the same success metric.
+`evaluate_agent` scores a run's SAC agent on its own pipeline: `train.py eval` and the greedy
+evaluation at the end of every training run.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 
+from mjx_reach import sac, training
 from mjx_reach.env import VecEnv
+
+EVAL_SEED = 1_000_003
+"""Seed of the evaluation episodes (`train.py eval --seed`, and the end of every training run):
+apart from every training seed, and the same for all of them, so runs are compared on the same
+episodes."""
+MAX_EVAL_ENVS = 1_000
+"""Envs stepped together by `evaluate_agent`; more episodes run as several batches in turn."""
 
 Policy = Callable[[dict[str, jax.Array], jax.Array], tuple[jax.Array, Any]]
 """`(obs, key) -> (action (num_envs, 6) in [-1, 1], extras)` on a batch of observations."""
@@ -78,3 +89,39 @@ def summarise(outputs: list[dict[str, jax.Array]], episodes: int) -> EvalResult:
         mean_final_distance=float(jnp.mean(distance)),
         episodes=int(reached.shape[0]),
     )
+
+
+def evaluate_agent(
+    trainer: training.Trainer,
+    agent: sac.SACState,
+    episodes: int,
+    key: jax.Array,
+    deterministic: bool = True,
+) -> dict[str, jax.Array]:
+    """`agent`'s success over `episodes` fresh episodes of `trainer`'s pipeline (pure).
+
+    The episodes run in batches of at most `MAX_EVAL_ENVS` envs, one after the other (one
+    `lax.map`), so jit it with `trainer`, `episodes` and `deterministic` closed over, and vmap it
+    over `agent` and `key` (seeds) as it is.
+
+    Args:
+        trainer: the run's trainer (its env, pipeline and, for boxes and pixel, detector).
+        agent: the SAC state to act with.
+        episodes: evaluation episodes, >= 1.
+        key: PRNG key of the episodes (balls, initial poses, sampled actions).
+        deterministic: act with tanh(mean) (greedy, the default) or sample the policy as in
+            training.
+
+    Returns:
+        `eval/success_rate` (share of episodes within the ball radius at some step) and
+        `eval/final_distance` (mean tip-ball distance at the episode's end, m), both ().
+    """
+    num_envs = min(episodes, MAX_EVAL_ENVS)
+    policy = sac.make_policy(agent, trainer.pipeline.obs_keys, deterministic)
+    evaluate = make_evaluate(trainer.make_vec(num_envs), policy)
+    keys = jax.random.split(key, math.ceil(episodes / num_envs))
+    out = jax.lax.map(evaluate, keys)  # (batches, num_envs) each
+    return {
+        "eval/success_rate": jnp.mean(out["reached"].reshape(-1)[:episodes]),
+        "eval/final_distance": jnp.mean(out["final_distance"].reshape(-1)[:episodes]),
+    }

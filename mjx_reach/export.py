@@ -33,7 +33,7 @@ import flax.linen as nn
 import jax
 import numpy as np
 
-from mjx_reach import checkpoint, networks, sac, training
+from mjx_reach import checkpoint, logs, networks, sac, training
 from mjx_reach.detector.boxes import default_boxes
 from mjx_reach.detector.model import Detector
 from mjx_reach.detector_obs import DETECT_EVERY, HISTORY, OBS_KEY
@@ -50,12 +50,9 @@ from mjx_reach.policy import FORMAT, VERSION  # the reader's: one definition of 
 
 
 def check_out(path: Path, overwrite: bool = False) -> None:
-    """FileExistsError if `path` exists and `overwrite` is off, or is a folder (checked before
-    any work)."""
-    if path.is_dir():
-        raise FileExistsError(f"--out {path} is a folder; name the policy file to write")
-    if path.exists() and not overwrite:
-        raise FileExistsError(f"--out {path} exists; pass --overwrite to replace it")
+    """FileExistsError if `path` exists and `overwrite` is off, or is a folder; ValueError if its
+    folder cannot be written (checked before any work)."""
+    logs.check_output_file(path, "--out", overwrite)
 
 
 def export_run(

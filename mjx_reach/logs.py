@@ -13,9 +13,11 @@ A shell helper (it does I/O). Files it writes in a run directory (see `mjx_reach
 from __future__ import annotations
 
 import csv
+import errno
 import io
 import math
 import os
+import tempfile
 import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -29,6 +31,7 @@ PathLike = str | os.PathLike
 CSV_NAME = "metrics.csv"
 STEP_COLUMN = "step"
 MIN_VIDEO_HEIGHT = 256
+VIDEO_SUFFIXES = (".mp4", ".gif")
 
 
 class MetricsLogger:
@@ -61,7 +64,7 @@ class MetricsLogger:
                 raise FileExistsError(
                     f"{self.csv_path} already exists and this is a fresh run. Fix: pass "
                     "resume_step=<restored step> when resuming, or clear the run directory "
-                    "(mjx_reach.checkpoint.prepare_run_dir(logdir, overwrite=True))."
+                    "(mjx_reach.run_dir.prepare_run_dir(logdir, overwrite=True))."
                 )
         elif self.csv_path.exists():
             header, rows = _read_csv(self.csv_path)
@@ -188,6 +191,46 @@ def plot_success(
     return out
 
 
+def check_output_file(
+    path: PathLike, flag: str, overwrite: bool = False, suffixes: Sequence[str] | None = None
+) -> None:
+    """Refuse, before any work starts, an output file that could not be written at the end.
+
+    Nothing is created: the nearest existing folder of `path` gets a probe file that is gone at
+    once (as root, `os.access` says yes even to read-only mounts and /proc).
+
+    Args:
+        path: the file a command will write.
+        flag: the command's flag of it (`--video`, `--out`), named by the messages.
+        overwrite: an existing file may be replaced.
+        suffixes: the allowed endings (lower case, e.g. `VIDEO_SUFFIXES`); None: any.
+
+    Raises:
+        ValueError: a suffix not allowed, or a folder that cannot be made or written.
+        FileExistsError: `path` is a folder, or exists and `overwrite` is off.
+    """
+    path = Path(path)
+    if suffixes is not None and path.suffix.lower() not in suffixes:
+        raise ValueError(f"{flag} {path} must end in {' or '.join(suffixes)}")
+    if path.is_dir():
+        raise FileExistsError(f"{flag} {path} is a folder; name the file to write")
+    if path.exists() and not overwrite:
+        raise FileExistsError(f"{flag} {path} exists; pass --overwrite to replace it")
+    folder = path.absolute().parent
+    while not folder.exists():  # the folders that are missing will be made
+        folder = folder.parent
+    try:
+        if not folder.is_dir():
+            raise NotADirectoryError(errno.ENOTDIR, "not a folder")
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError as e:
+        raise ValueError(
+            f"{flag} {path} cannot be written ({folder}: {e.strerror or type(e).__name__}). Fix: "
+            "choose a folder you can write to."
+        ) from e
+
+
 def tile_frames(frames: Any) -> np.ndarray:
     """Cameras side by side, upscaled (nearest) by an integer factor to >= 256 px high.
 
@@ -240,7 +283,7 @@ def write_video(frames: Any, path: PathLike, fps: int = 20) -> Path:
         raise ValueError(f"fps must be positive, got {fps}")
     out = Path(path)
     suffix = out.suffix.lower()
-    if suffix not in (".mp4", ".gif"):
+    if suffix not in VIDEO_SUFFIXES:
         raise ValueError(f"Video path must end in .mp4 or .gif, got {out.name!r}.")
     out.parent.mkdir(parents=True, exist_ok=True)
     if suffix == ".gif":

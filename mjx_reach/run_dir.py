@@ -11,7 +11,8 @@ A shell helper (it does I/O). Layout of a run directory::
         <step>/                one checkpoint, e.g. checkpoints/20000/
           state/               the pytree (Orbax StandardSave: OCDBT/zarr, zstd-compressed)
           config/metadata      the config dict as JSON (Orbax JsonSave)
-        <step>.orbax-checkpoint-tmp-*   a save in progress or interrupted: ignored
+        <step>.orbax-checkpoint-tmp-*   a save in progress or interrupted: ignored by readers,
+                                        deleted on resume (`checkpoint.remove_unfinished_saves`)
 """
 
 from __future__ import annotations
@@ -55,14 +56,15 @@ def prepare_run_dir(logdir: PathLike, overwrite: bool = False, resume: bool = Fa
     path = Path(logdir).absolute()
     if overwrite and resume:
         raise RunDirError(
-            "overwrite=True and resume=True contradict each other: choose one (resume continues "
-            f"the run in {path}, overwrite deletes it)."
+            "--overwrite (overwrite=True) and --resume (resume=True) contradict each other: "
+            f"choose one (--resume continues the run in {path}, --overwrite deletes it)."
         )
     if resume:
         if latest_step(checkpoint_dir(path)) is None:
             raise RunDirError(
-                f"Cannot resume: no checkpoint in {checkpoint_dir(path)}. Fix: check the logdir, "
-                "or start a fresh run without resume (with overwrite=True to clear old logs)."
+                f"Cannot resume: no checkpoint in {checkpoint_dir(path)}. Fix: check --logdir, or "
+                "start a fresh run without --resume (resume=True), with --overwrite "
+                "(overwrite=True) to clear old logs."
             )
         return path
     try:
@@ -70,7 +72,7 @@ def prepare_run_dir(logdir: PathLike, overwrite: bool = False, resume: bool = Fa
     except OSError as e:  # a folder that cannot be made or written (read-only, under /proc, ...)
         raise RunDirError(
             f"Cannot write the run directory {path} ({e.strerror or type(e).__name__}). Fix: "
-            "choose a logdir in a folder you can write to."
+            "choose a run directory in a folder you can write to."
         ) from e
     return path
 
@@ -78,14 +80,17 @@ def prepare_run_dir(logdir: PathLike, overwrite: bool = False, resume: bool = Fa
 def _prepare_fresh(path: Path, overwrite: bool) -> None:
     """`prepare_run_dir` of a fresh run (`path` absolute)."""
     if path.exists() and not path.is_dir():
-        raise RunDirError(f"logdir {path} exists and is not a directory: choose another logdir.")
+        raise RunDirError(
+            f"The run directory {path} exists and is not a directory: choose another."
+        )
     entries = (
         sorted(p.name for p in path.iterdir() if p.name != RUN_MARKER) if path.is_dir() else []
     )
     if entries and not overwrite:
         raise RunDirError(
-            f"logdir {path} already holds {listing(entries)} from an earlier run. Fix: pass "
-            "resume=True to continue it, overwrite=True to delete it, or choose another logdir."
+            f"The run directory {path} already holds {listing(entries)} from an earlier run. Fix: "
+            "pass --overwrite (overwrite=True) to delete it or choose another directory; a "
+            "train.py run is continued with --resume (resume=True)."
         )
     if entries:
         _refuse_to_clear(path, entries)
@@ -105,11 +110,13 @@ def _refuse_to_clear(path: Path, entries: list[str]) -> None:
     if path in (Path(path.anchor), home) or path == cwd or path in cwd.parents:
         raise RunDirError(
             f"Refusing to clear {path} (the filesystem root, your home or the working directory "
-            "or one of its parents) even with overwrite=True. Fix: use a dedicated logdir."
+            "or one of its parents) even with --overwrite (overwrite=True). Fix: use a dedicated "
+            "run directory."
         )
     if not any((path / name).exists() for name in _RUN_ENTRIES):
         raise RunDirError(
-            f"Refusing to clear {path} with overwrite=True: it holds {listing(entries)} but no "
-            f"{RUN_MARKER} marker, {CHECKPOINT_SUBDIR}/ or metrics.csv, so it does not look like "
-            "a run directory. Fix: choose another logdir, or empty it yourself."
+            f"Refusing to clear {path} with --overwrite (overwrite=True): it holds "
+            f"{listing(entries)} but no {RUN_MARKER} marker, {CHECKPOINT_SUBDIR}/ or metrics.csv, "
+            "so it does not look like a run directory. Fix: choose another directory, or empty "
+            "it yourself."
         )

@@ -68,20 +68,24 @@ def make_mesh(num_devices: int | None = None, devices: Sequence[jax.Device] | No
 
 def check_divisible(num_envs: int, num_devices: int) -> None:
     """Raise a ValueError naming both numbers unless the envs split evenly over the devices."""
-    _check_split(num_envs, num_devices, "num_envs", "steps the same number of envs")
+    _check_split(num_envs, num_devices, "TrainConfig.num_envs", "steps the same number of envs")
 
 
 def check_batch_divisible(batch_size: int, num_devices: int) -> None:
     """Raise a ValueError naming both numbers unless the batch splits evenly over the devices."""
-    _check_split(batch_size, num_devices, "batch_size", "takes the same share of each batch")
+    _check_split(
+        batch_size, num_devices, "SACConfig.batch_size", "takes the same share of each batch"
+    )
 
 
 def _check_split(count: int, num_devices: int, name: str, why: str) -> None:
+    """`name`: the config field, e.g. `TrainConfig.num_envs` (train.py's flag is its last part)."""
     if count % num_devices:
         up = -(-count // num_devices) * num_devices
-        flag = "--" + name.replace("_", "-")
+        flag = "--" + name.rpartition(".")[2].replace("_", "-")
         raise ValueError(
-            f"{name} {count} is not divisible by the {num_devices} devices: every device {why}. "
+            f"{flag} {count} ({name}) is not divisible by the {num_devices} devices: every "
+            f"device {why}. "
             f"Fix: pass {flag} {up} (a multiple of {num_devices}), or --devices a divisor of "
             f"{count}."
         )

@@ -67,13 +67,17 @@ class TrainConfig:
         get_pipeline(self.pipeline)
         for name in ("num_envs", "episodes", "steps_per_epoch", "success_window"):
             if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+                raise ValueError(f"{_named(name)} must be >= 1, got {getattr(self, name)}")
         if self.demos < 0:
-            raise ValueError(f"demos must be >= 0, got {self.demos}")
+            raise ValueError(f"{_named('demos')} must be >= 0, got {self.demos}")
         if self.demo_mode not in ("prefill", "separate"):
-            raise ValueError(f"demo_mode must be 'prefill' or 'separate', got {self.demo_mode!r}")
+            raise ValueError(
+                f"{_named('demo_mode')} must be 'prefill' or 'separate', got {self.demo_mode!r}"
+            )
         if not 0.0 < self.demo_fraction < 1.0:
-            raise ValueError(f"demo_fraction must be in (0, 1), got {self.demo_fraction}")
+            raise ValueError(
+                f"{_named('demo_fraction')} must be in (0, 1), got {self.demo_fraction}"
+            )
         if get_pipeline(self.pipeline).detector_mode and not self.detector:
             raise ValueError(
                 f"the {self.pipeline} pipeline needs a trained detector: pass --detector DIR "
@@ -84,6 +88,14 @@ class TrainConfig:
     def demo_envs(self) -> int:
         """Envs of the demo rollout: `demos` rounded up to a multiple of `num_envs`."""
         return math.ceil(self.demos / self.num_envs) * self.num_envs
+
+
+def _named(field: str) -> str:
+    """A `TrainConfig` field as train.py's flag and its Python name, for error messages (every
+    field but `success_window` is a flag of the same name)."""
+    if field == "success_window":
+        return f"TrainConfig.{field}"
+    return f"--{field.replace('_', '-')} (TrainConfig.{field})"
 
 
 @struct.dataclass

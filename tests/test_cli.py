@@ -1,23 +1,27 @@
 """train.py in-process: flag validation, run-directory safety, eval's error paths, train -> eval.
 
 `train.main(argv)` returns 2 and prints `error: ...` to stderr on a user error (tyro itself exits
-with 2 on a flag it cannot parse). One tiny CLI run (2 envs, 2 episodes, a checkpoint per epoch)
-is shared by the eval tests. With the CPU preset's min_replay_size it never updates SAC: these
-tests are about the shell; tests/test_training.py covers learning.
+with 2 on a flag it cannot parse); the errors name the CLI's flags. One tiny CLI run (2 envs, 2
+episodes, a checkpoint per epoch, a greedy evaluation of 2 episodes at the end) is shared by the
+eval tests. With the CPU preset's min_replay_size it never updates SAC: these tests are about the
+shell; tests/test_training.py covers learning.
 """
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
+import io
 import json
 import shutil
 import sys
 from pathlib import Path
 
 import jax
+import numpy as np
 import pytest
 
-from mjx_reach import runs
+from mjx_reach import logs, runs
 from mjx_reach.detector.config import ModelConfig
 from mjx_reach.detector.model import Detector, init_params
 from mjx_reach.detector.saved import save_detector
@@ -44,6 +48,7 @@ TINY = [
     "--batch-size", "8",
     "--updates-per-step", "1",
     "--checkpoint-every", "1",
+    "--eval-episodes", "2",
 ]  # fmt: skip
 
 
@@ -71,12 +76,19 @@ def _in_tmp_path(tmp_path, monkeypatch):
 
 
 @pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory) -> Path:
-    """A finished tiny CLI run: 2 epochs of 50 steps, checkpoints 1 and 2."""
+def tiny_run_and_output(tmp_path_factory) -> tuple[Path, str]:
+    """A finished tiny CLI run (2 epochs of 50 steps, checkpoints 1 and 2) and its stdout."""
     logdir = tmp_path_factory.mktemp("cli") / "run"
-    code = train.main([*TINY, "--logdir", str(logdir)])
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        code = train.main([*TINY, "--logdir", str(logdir)])
     assert code == 0
-    return logdir
+    return logdir, out.getvalue()
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tiny_run_and_output) -> Path:
+    return tiny_run_and_output[0]
 
 
 def _broken_copy(run: Path, dest: Path) -> tuple[Path, Path]:
@@ -92,13 +104,15 @@ def _broken_copy(run: Path, dest: Path) -> tuple[Path, Path]:
 @pytest.mark.parametrize(
     "flags, words",
     [
-        (["--num-envs", "0"], ["num-envs", "0"]),
-        (["--episodes", "0"], ["episodes", "0"]),
-        (["--demos", "-1"], ["demos", "-1"]),
-        (["--demo-fraction", "1.5"], ["demo-fraction", "1.5"]),
+        (["--num-envs", "0"], ["--num-envs (TrainConfig.num_envs) must be >= 1, got 0"]),
+        (["--episodes", "0"], ["--episodes (TrainConfig.episodes)", "0"]),
+        (["--demos", "-1"], ["--demos (TrainConfig.demos)", "-1"]),
+        (["--demo-fraction", "1.5"], ["--demo-fraction (TrainConfig.demo_fraction)", "1.5"]),
+        (["--curl.pad", "-1"], ["--curl.pad (CurlConfig.pad)", "-1"]),
+        (["--eval-episodes", "-1"], ["--eval-episodes", "-1"]),
         (["--batch-size", "0"], ["--batch-size", "0"]),
         (["--updates-per-step", "0"], ["--updates-per-step", "0"]),
-        (["--steps-per-epoch", "0"], ["steps-per-epoch", "0"]),
+        (["--steps-per-epoch", "0"], ["--steps-per-epoch (TrainConfig.steps_per_epoch)", "0"]),
         (["--checkpoint-every", "-1"], ["--checkpoint-every", "-1"]),
         (["--keep-checkpoints", "0"], ["--keep-checkpoints", "0"]),
         (["--init-alpha", "0"], ["--init-alpha", "0"]),
@@ -168,6 +182,15 @@ def test_train_rejects_unknown_pipeline(capsys):
 # --- train: run directories ----------------------------------------------------------------------
 
 
+def test_help_lists_the_subcommands(capsys):
+    with pytest.raises(SystemExit) as exc:
+        train.main(["--help"])
+    assert exc.value.code == 0
+    out = capsys.readouterr().out
+    assert "train.py eval --checkpoint RUN" in out and "train.py export --checkpoint RUN" in out
+    assert "--eval-episodes" in out
+
+
 def test_resume_needs_logdir(capsys):
     code, _, err = cli(capsys, "--resume")
     assert_user_error(code, err, "--resume", "--logdir")
@@ -177,12 +200,12 @@ def test_resume_from_a_run_without_checkpoints(capsys, tmp_path):
     logdir = tmp_path / "empty"
     logdir.mkdir()
     code, _, err = cli(capsys, "--resume", "--logdir", logdir)
-    assert_user_error(code, err, "no checkpoint", str(logdir))
+    assert_user_error(code, err, "no checkpoint", str(logdir), "--logdir", "--resume (resume=True)")
 
 
 def test_resume_and_overwrite_contradict(capsys, tmp_path):
     code, _, err = cli(capsys, "--resume", "--overwrite", "--logdir", tmp_path)
-    assert_user_error(code, err, "overwrite", "resume")
+    assert_user_error(code, err, "--overwrite (overwrite=True)", "--resume (resume=True)")
 
 
 def test_fresh_run_refuses_an_earlier_run_dir(capsys, tmp_path):
@@ -192,7 +215,7 @@ def test_fresh_run_refuses_an_earlier_run_dir(capsys, tmp_path):
 
     code, _, err = cli(capsys, *TINY, "--logdir", logdir)
 
-    assert_user_error(code, err, str(logdir), "metrics.csv", "overwrite", "resume")
+    assert_user_error(code, err, str(logdir), "metrics.csv", "--overwrite", "--resume")
     assert (logdir / "metrics.csv").read_text() == "step\n1\n"
 
 
@@ -217,6 +240,28 @@ def test_eval_rejects_zero_episodes(capsys, tmp_path):
     assert_user_error(code, err, "--episodes", "0")
 
 
+@pytest.mark.parametrize(
+    ("command", "where", "words"),
+    [
+        ("eval", lambda tmp: tmp / "reach.txt", ["--video", "reach.txt", ".mp4 or .gif"]),
+        ("eval", lambda tmp: tmp / "a_file" / "reach.mp4", ["--video", "cannot be written"]),
+        ("eval", lambda tmp: Path("/proc/mjx_reach/reach.gif"), ["--video", "cannot be written"]),
+        ("export", lambda tmp: tmp / "a_file" / "policy.npz", ["--out", "cannot be written"]),
+        ("export", lambda tmp: Path("/proc/mjx_reach/p.npz"), ["--out", "cannot be written"]),
+    ],
+)
+def test_output_files_are_checked_before_any_work(capsys, tmp_path, command, where, words):
+    """Checked first: the checkpoint named does not exist, so a check that came after reading
+    it (let alone after the evaluation) would fail on that instead."""
+    (tmp_path / "a_file").write_text("not a folder")
+    flag = "--video" if command == "eval" else "--out"
+    missing = tmp_path / "no_run"
+    code, out, err = cli(capsys, command, "--checkpoint", missing, flag, where(tmp_path))
+    assert_user_error(code, err, *words)
+    assert "does not exist" not in err and not out
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a_file"]  # nothing made
+
+
 def test_eval_refuses_to_overwrite_a_video(capsys, tiny_run, tmp_path):
     video = tmp_path / "reach.mp4"
     video.write_bytes(b"keep me")
@@ -229,7 +274,7 @@ def test_eval_refuses_to_overwrite_a_video(capsys, tiny_run, tmp_path):
 
 def test_eval_unknown_step(capsys, tiny_run):
     code, _, err = cli(capsys, "eval", "--checkpoint", tiny_run, "--step", "7")
-    assert_user_error(code, err, "step 7", "[1, 2]")
+    assert_user_error(code, err, "step 7", "[1, 2]", "--step (step=...)")
 
 
 def _largest_file(state: Path) -> Path:
@@ -256,7 +301,7 @@ def test_eval_corrupt_checkpoint(capsys, tiny_run, tmp_path, corrupt):
     code, out, err = cli(capsys, "eval", "--checkpoint", run, "--episodes", "2")
 
     # Names the broken checkpoint and the way back: the previous one (step 1).
-    assert_user_error(code, err, "corrupt", str(state.parent), "step=1")
+    assert_user_error(code, err, "corrupt", str(state.parent), "--step 1")
     assert "success rate" not in out
 
 
@@ -283,6 +328,19 @@ def test_tiny_run_writes_checkpoints_and_logs(tiny_run):
         assert (tiny_run / name).stat().st_size > 0, name
 
 
+def test_the_run_ends_with_a_greedy_evaluation_logged_and_printed(tiny_run_and_output):
+    run, out = tiny_run_and_output
+    columns = logs.read_metrics(run / "metrics.csv")
+    rows = np.isfinite(columns["eval/success_rate"])
+    assert rows.sum() == 1 and rows[-1]  # one row, after the last epoch's
+    assert columns["step"][-1] == columns["step"][-2]  # at the final env step
+    distance = columns["eval/final_distance"][-1]
+    done = next(line for line in out.splitlines() if line.startswith("done: "))
+    assert "training success (sampled policy, last " in done
+    assert f"greedy evaluation on 2 fresh episodes {columns['eval/success_rate'][-1]:.1%}" in done
+    assert f"final distance {distance:.3f} m" in done.rpartition("greedy")[2]
+
+
 def test_eval_reports_success_and_writes_a_video(capsys, tiny_run, tmp_path):
     video = tmp_path / "reach.mp4"
 
@@ -291,7 +349,10 @@ def test_eval_reports_success_and_writes_a_video(capsys, tiny_run, tmp_path):
     )
 
     assert code == 0, err
-    assert "(epoch 2): success rate" in out and "over 2 episodes" in out
+    assert "(epoch 2): greedy success rate" in out and "over 2 episodes" in out
+    # The end of the run scored the same episodes (eval's default seed) with the same function.
+    distance = logs.read_metrics(tiny_run / "metrics.csv")["eval/final_distance"][-1]
+    assert f"mean final distance {distance:.3f} m" in out
     data = video.read_bytes()
     assert len(data) > 1000 and data[4:8] == b"ftyp"  # an MP4 container
 
@@ -304,7 +365,8 @@ def test_detector_run_is_evaluated_with_its_own_copy_of_the_detector(capsys, tmp
     save_detector(original, Detector(cfg, init_params(cfg, jax.random.key(0))))
     run = tmp_path / "pixel_run"
     pixel = ["--pipeline", "pixel", "--detector", original, "--logdir", run]
-    code, _, err = cli(capsys, *TINY, "--episodes", "1", "--checkpoint-every", "0", *pixel)
+    once = ["--episodes", "1", "--checkpoint-every", "0", "--eval-episodes", "0"]
+    code, _, err = cli(capsys, *TINY, *once, *pixel)
     assert code == 0, err
     saved = json.loads((run / "config.json").read_text())["train"]["detector"]
     assert saved == runs.RUN_DETECTOR and (run / saved / "checkpoints").is_dir()

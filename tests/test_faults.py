@@ -34,6 +34,7 @@ TINY = [
     "--updates-per-step", "1",
     "--checkpoint-every", "1",
     "--keep-checkpoints", "5",
+    "--eval-episodes", "2",
 ]  # fmt: skip
 
 
@@ -120,7 +121,7 @@ def test_corrupt_checkpoint_is_one_line_and_left_as_it_was(
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1, result.stderr[-2000:]
     previous = _steps(run)[-2]  # the way back the message names
-    assert_user_error(2, result.stderr, "corrupt", str(state.parent), f"step={previous}")
+    assert_user_error(2, result.stderr, "corrupt", str(state.parent), f"--step {previous}")
     # Nothing was written or deleted: the damaged checkpoint and the good ones are as they were.
     after = {p: p.read_bytes() for p in run.rglob("*") if p.is_file()}
     changed = [p for p in before if after.get(p) != before[p]]
@@ -160,7 +161,7 @@ def test_killed_run_resumes_to_the_uninterrupted_state(tiny_run, cache, tmp_path
         proc.wait(timeout=900)
     assert first.is_dir() and proc.returncode == -signal.SIGKILL, "not killed mid-run"
 
-    resumed = _train_py("--resume", "--logdir", logdir, cache=cache)
+    resumed = _train_py("--resume", "--logdir", logdir, "--eval-episodes", "2", cache=cache)
 
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     chex.assert_trees_all_equal(_raw(_final_state(logdir)), _raw(_final_state(tiny_run)))
@@ -172,6 +173,30 @@ def test_resuming_a_finished_run_says_so(capsys, tiny_run, tmp_path):
     assert code == 0, err
     assert "is finished" in out and "--episodes N" in out and "Traceback" not in err
     assert _steps(run) == _steps(tiny_run)  # nothing saved
+
+
+def test_resume_removes_the_folders_of_unfinished_saves_and_nothing_else(
+    capsys, tiny_run, tmp_path
+):
+    """A run killed while saving leaves Orbax's temporary folder; resume deletes it, says so, and
+    leaves every other entry (a look-alike file, a folder of another name) as it was."""
+    run, _ = _copy(tiny_run, tmp_path / "run")
+    ckpt = checkpoint.checkpoint_dir(run)
+    unfinished = ckpt / "5.orbax-checkpoint-tmp-1767225600"
+    (unfinished / "state").mkdir(parents=True)
+    (unfinished / "state" / "manifest.ocdbt").write_bytes(b"half")
+    keep = [ckpt / "notes", ckpt / "6.orbax-checkpoint-tmp-0.txt", run / "7.orbax-checkpoint-tmp-1"]
+    keep[0].mkdir()
+    for path in keep[1:]:
+        path.write_text("not a save")
+    before = sorted(p for p in run.rglob("*") if not p.is_relative_to(unfinished))
+
+    code, out, err = cli(capsys, "--resume", "--logdir", run)
+
+    assert code == 0, err
+    assert f"removed {unfinished}: a save that never finished" in out
+    assert not unfinished.exists()
+    assert sorted(run.rglob("*")) == before
 
 
 @pytest.mark.parametrize(

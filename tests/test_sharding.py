@@ -265,10 +265,14 @@ def test_uneven_split_names_both_numbers(report):
 
 def test_check_divisible_and_mesh_size_errors():
     sharding.check_divisible(8, 4)
-    with pytest.raises(ValueError, match=r"num_envs 6 is not divisible by the 4 devices"):
+    with pytest.raises(
+        ValueError, match=r"--num-envs 6 \(TrainConfig.num_envs\) is not divisible by the 4 devices"
+    ):
         sharding.check_divisible(6, 4)
     sharding.check_batch_divisible(512, 4)
-    with pytest.raises(ValueError, match=r"batch_size 6 .* 4 devices.*--batch-size 8"):
+    with pytest.raises(
+        ValueError, match=r"--batch-size 6 \(SACConfig.batch_size\) .* 4 devices.*--batch-size 8"
+    ):
         sharding.check_batch_divisible(6, 4)
     with pytest.raises(ValueError, match="--devices between 1 and"):
         sharding.make_mesh(jax.device_count() + 1)
