@@ -244,8 +244,10 @@ def report_ours(path: str, target: float) -> None:
     """The first row of a `train.py` `metrics.csv` at `target`, and its last row."""
     with open(path) as f:
         rows = list(csv.DictReader(f))
-    # The epochs' rows; the greedy evaluation at the end of the run is a row of its own.
-    greedy = next((float(r["eval/success_rate"]) for r in rows if r.get("eval/success_rate")), None)
+    # The epochs' rows; the greedy evaluations at the end of a run (and of each part of a resumed
+    # one) are rows of their own: the last is the final policy's.
+    evals = [float(r["eval/success_rate"]) for r in rows if r.get("eval/success_rate")]
+    greedy = evals[-1] if evals else None
     rows = [r for r in rows if r.get("episode/success_rate")]
     hit = next((r for r in rows if float(r["episode/success_rate"]) >= target), None)
 

@@ -26,8 +26,9 @@ def main(folder: Path) -> None:
     for name in sorted(set(times) | {p.stem for p in folder.glob("*.csv")}):
         path = folder / f"{name}.csv"
         rows = list(csv.DictReader(path.open())) if path.exists() else []
-        # The epochs' rows; the greedy evaluation's is apart (one row, after them).
-        greedy = next((r for r in rows if r.get("eval/success_rate")), {})
+        # The epochs' rows; the greedy evaluations at the end of the run (and of each part of a
+        # resumed one) are rows of their own: the last is the final policy's.
+        greedy = next((r for r in reversed(rows) if r.get("eval/success_rate")), {})
         rows = [r for r in rows if r.get("episode/success_rate")]
         hit = next((r for r in rows if float(r["episode/success_rate"]) >= TARGET), None)
         last = rows[-1] if rows else {}

@@ -108,7 +108,6 @@ def _broken_copy(run: Path, dest: Path) -> tuple[Path, Path]:
         (["--episodes", "0"], ["--episodes (TrainConfig.episodes)", "0"]),
         (["--demos", "-1"], ["--demos (TrainConfig.demos)", "-1"]),
         (["--demo-fraction", "1.5"], ["--demo-fraction (TrainConfig.demo_fraction)", "1.5"]),
-        (["--curl.pad", "-1"], ["--curl.pad (CurlConfig.pad)", "-1"]),
         (["--eval-episodes", "-1"], ["--eval-episodes", "-1"]),
         (["--batch-size", "0"], ["--batch-size", "0"]),
         (["--updates-per-step", "0"], ["--updates-per-step", "0"]),
@@ -177,6 +176,15 @@ def test_train_rejects_unknown_pipeline(capsys):
     assert exc.value.code == 2
     err = capsys.readouterr().err
     assert "nope" in err and "pipeline" in err
+
+
+def test_a_nested_config_error_names_the_flag(capsys, monkeypatch):
+    """CurlConfig refuses the value while tyro builds it: tyro's box (exit 2), in CLI words."""
+    monkeypatch.setenv("COLUMNS", "200")  # one line, whatever the terminal
+    with pytest.raises(SystemExit) as exc:
+        train.main(["--curl.pad", "-1"])
+    assert exc.value.code == 2
+    assert "--curl.pad (CurlConfig.pad) must be >= 0, got -1" in capsys.readouterr().err
 
 
 # --- train: run directories ----------------------------------------------------------------------
