@@ -466,8 +466,9 @@ def evaluate(args: EvalArgs) -> None:
     state, _, step = checkpoint.restore(ckpt_dir, abstract, args.step)
     agent = state.agent
 
-    episodes_key, video_key = jax.random.split(jax.random.key(args.seed))
-    result = greedy_evaluation(trainer, agent, args.episodes, episodes_key)
+    # The key itself for the episodes: the end of a training run scores the same ones.
+    key = jax.random.key(args.seed)
+    result = greedy_evaluation(trainer, agent, args.episodes, key)
     print(
         f"checkpoint {ckpt_dir} (epoch {step}): greedy success rate "
         f"{result['eval/success_rate']:.1%} over {args.episodes} episodes, mean final distance "
@@ -481,7 +482,7 @@ def evaluate(args: EvalArgs) -> None:
             video_vec = VecReachEnv(ReachEnv(env_config), 1)
         policy = sac.make_policy(agent, trainer.pipeline.obs_keys)
         record = evaluation.make_evaluate(video_vec, policy, record_frames=True)
-        frames = jax.jit(record)(video_key)["pixels"]
+        frames = jax.jit(record)(jax.random.fold_in(key, 1))["pixels"]
         path = logs.write_video(np.asarray(frames[:, 0]), args.video)
         print(f"wrote {path}: front | wrist cameras of one episode")
 

@@ -260,7 +260,8 @@ def test_rendering_is_split_per_device_under_the_mesh(report):
 def test_uneven_split_names_both_numbers(report):
     message = report["uneven_error"]
     assert message is not None
-    assert "num_envs 3" in message and "2 devices" in message and "--num-envs 4" in message
+    assert "--num-envs 3 (TrainConfig.num_envs)" in message and "2 devices" in message
+    assert "--num-envs 4" in message
 
 
 def test_check_divisible_and_mesh_size_errors():
