@@ -16,7 +16,15 @@ from pathlib import Path
 from mjx_reach import compilation
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY = ["--num-envs", "2", "--episodes", "2", "--steps-per-epoch", "20", "--batch-size", "8"]
+# No greedy evaluation at the end: its compile would double each run's time, and the last
+# metrics.csv row stays the last epoch's.
+TINY = [
+    "--num-envs", "2",
+    "--episodes", "2",
+    "--steps-per-epoch", "20",
+    "--batch-size", "8",
+    "--eval-episodes", "0",
+]  # fmt: skip
 
 
 def _train(logdir: Path, cache: str, *flags: str) -> dict[str, float]:
