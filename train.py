@@ -396,7 +396,7 @@ def run(args: TrainArgs, mesh: jax.sharding.Mesh, fresh: training.Trainer | None
     with (
         checkpoint.CheckpointSaver(ckpt_dir, max_to_keep=args.keep_checkpoints) as saver,
         logs.MetricsLogger(
-            logdir, resume_step=int(state.env_steps) * cfg.num_envs if args.resume else None
+            logdir, resume_step=int(state.env_steps[0]) * cfg.num_envs if args.resume else None
         ) as logger,
         tqdm(
             total=cfg.episodes, initial=min(finished, cfg.episodes), unit="ep", dynamic_ncols=True

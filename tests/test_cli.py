@@ -357,10 +357,13 @@ def test_tiny_run_writes_checkpoints_and_logs(tiny_run):
         assert (tiny_run / name).stat().st_size > 0, name
     # Two seeds: the mean under each key, and the episode figures of each seed beside it.
     columns = logs.read_metrics(tiny_run / "metrics.csv")
-    rates = logs.seed_values(columns, "episode/success_rate")
+    epochs = np.isfinite(columns["episode/success_rate"])  # not the greedy evaluation's row
+    rates = logs.seed_values(columns, "episode/success_rate")[epochs]
     assert rates.shape == (2, 2)  # 2 epochs x 2 seeds
-    np.testing.assert_allclose(columns["episode/success_rate"], rates.mean(axis=1), atol=1e-6)
-    assert logs.seed_values(columns, "episodes")[-1].min() >= 2  # the run ran until both had
+    mean = columns["episode/success_rate"][epochs]
+    np.testing.assert_allclose(mean, rates.mean(axis=1), atol=1e-6)
+    assert logs.seed_values(columns, "episodes")[epochs][-1].min() >= 2  # until both had 2
+    assert logs.seed_values(columns, "eval/success_rate")[-1].shape == (2,)  # each seed's greedy
 
 
 def test_the_run_ends_with_a_greedy_evaluation_logged_and_printed(tiny_run_and_output):
