@@ -155,11 +155,10 @@ def seed_summary(
 
 def seed_values(columns: Mapping[str, np.ndarray], key: str) -> np.ndarray | None:
     """(rows, N) of the `<key>/seed<k>` columns of a read metrics CSV; None if it has none."""
-    names = [f"{key}/seed{k}" for k in range(len(columns))]
-    present = [name for name in names if name in columns]
-    if not present:
-        return None
-    return np.stack([columns[name] for name in present], axis=1)
+    present = []
+    while f"{key}/seed{len(present)}" in columns:
+        present.append(columns[f"{key}/seed{len(present)}"])
+    return np.stack(present, axis=1) if present else None
 
 
 def read_metrics(csv_path: PathLike) -> dict[str, np.ndarray]:

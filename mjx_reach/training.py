@@ -66,8 +66,8 @@ class TrainConfig:
     seed: int = 0
     """PRNG seed of the whole run (env, agent, demos); with `seeds` > 1, of its first agent."""
     seeds: int = 1
-    """Independent agents trained together in one program (vmapped over a leading axis of the
-    state): agent k is the one-seed run with seed `seed + k`."""
+    """Independent agents trained together in one program, over a leading axis of the state
+    (`Trainer.seeds_batched` says how): agent k is the one-seed run with seed `seed + k`."""
 
     def __post_init__(self) -> None:
         get_pipeline(self.pipeline)
