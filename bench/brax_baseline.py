@@ -72,7 +72,9 @@ class Tally:
         self.episodes += int(done.sum())
         self.recent.extend(np.asarray(episode_metrics["success"])[done].tolist())
         rate = float(np.mean(self.recent)) if self.recent else 0.0
-        if self.reached is None and rate >= self.target:
+        # Only a full window counts, as in train.py's table: the first episodes to end are the
+        # short, successful ones.
+        if self.reached is None and len(self.recent) == WINDOW and rate >= self.target:
             self.reached = (self.episodes, env_steps, time.perf_counter() - self.start)
             emit(
                 event="target",
@@ -275,9 +277,13 @@ DEFAULTS = {
         num_envs=2048,
         batch_size=512,
         num_minibatches=32,
+        # PandaPickCube's 10 resets per eval reset every env after each training step (80 steps
+        # per env), before our 100-step limit: no timeout is ever counted, so the training
+        # success counts only successes (measured: 1.0 from the first 25 episodes on). Without
+        # resets each env replays its first ball (docs/BRAX.md).
         num_evals=40,
         num_eval_envs=128,
-        num_resets_per_eval=10,
+        num_resets_per_eval=0,
     ),
     "sac": dict(
         num_timesteps=2_000_000, num_envs=128, batch_size=512, num_evals=20, num_eval_envs=128
