@@ -19,6 +19,7 @@ import jax.numpy as jnp
 
 from mjx_reach import sac, training
 from mjx_reach.env import VecEnv
+from mjx_reach.sharding import ENV_AXIS
 
 EVAL_SEED = 1_000_003
 """Seed of the evaluation episodes (`train.py eval --seed`, and the end of every training run):
@@ -91,6 +92,15 @@ def summarise(outputs: list[dict[str, jax.Array]], episodes: int) -> EvalResult:
     )
 
 
+def eval_envs(episodes: int) -> int:
+    """Envs of one evaluation batch: at most `MAX_EVAL_ENVS`, rounded up to a multiple of the
+    devices that split the envs when traced under such a mesh (the renderer runs one shard per
+    device, `sharding.per_env_shard`); the extra episodes are left out of the figures."""
+    mesh = jax.sharding.get_abstract_mesh()
+    split = 1 if mesh.empty else mesh.shape.get(ENV_AXIS, 1)
+    return -(-min(episodes, MAX_EVAL_ENVS) // split) * split
+
+
 def evaluate_agent(
     trainer: training.Trainer,
     agent: sac.SACState,
@@ -116,7 +126,7 @@ def evaluate_agent(
         `eval/success_rate` (share of episodes within the ball radius at some step) and
         `eval/final_distance` (mean tip-ball distance at the episode's end, m), both ().
     """
-    num_envs = min(episodes, MAX_EVAL_ENVS)
+    num_envs = eval_envs(episodes)
     policy = sac.make_policy(agent, trainer.pipeline.obs_keys, deterministic)
     evaluate = make_evaluate(trainer.make_vec(num_envs), policy)
     keys = jax.random.split(key, math.ceil(episodes / num_envs))

@@ -36,7 +36,7 @@ SCRIPT = textwrap.dedent(
     import jax
     import numpy as np
 
-    from mjx_reach import checkpoint, sac, sharding, training
+    from mjx_reach import checkpoint, evaluation, sac, sharding, training
     from mjx_reach.env import EnvConfig, ReachEnv, VecReachEnv
 
     RTOL, ATOL, EPOCHS = {rtol}, {atol}, {epochs}
@@ -165,6 +165,19 @@ SCRIPT = textwrap.dedent(
     report["render_equal"] = bool(np.array_equal(np.asarray(plain), np.asarray(split)))
     report["render_devices"] = split.sharding.num_devices
 
+    # The greedy evaluation at the end of a run, under the mesh: 3 episodes on 2 devices run as
+    # one batch of 4 envs, so the renderer's shards stay even.
+    image = training.Trainer(
+        training.TrainConfig(num_envs=NUM_ENVS, steps_per_epoch=10, pipeline="image"),
+        EnvConfig(render=True, image_size=16, episode_length=5),
+        SAC,
+    )
+    agent = jax.eval_shape(image.init, key).agent
+    with jax.set_mesh(meshes[2]):
+        report["eval_envs_3"] = evaluation.eval_envs(3)
+        out = jax.eval_shape(lambda a: evaluation.evaluate_agent(image, a, 3, key), agent)
+    report["eval_traced"] = sorted(out)
+
     uneven = training.Trainer(training.TrainConfig(num_envs=3, steps_per_epoch=10), ENV, SAC)
     try:
         sharding.train_state_shardings(jax.eval_shape(uneven.init, key), meshes[2], 3)
@@ -224,6 +237,12 @@ def test_update_is_split_over_devices_and_gradients_all_reduced(report):
     # ... and the compiler sums the twin critic's gradients (leaves (2, 32, 32)) over devices.
     reduced = [shapes for op, shapes in report["collectives"] if op == "all-reduce"]
     assert any("f32[2,32,32]" in shapes for shapes in reduced), reduced
+
+
+def test_evaluation_batch_is_even_over_devices(report):
+    # An odd --eval-episodes on 2 devices traces (the renderer's shard_map needs even shards).
+    assert report["eval_envs_3"] == 4
+    assert report["eval_traced"] == ["eval/final_distance", "eval/success_rate"]
 
 
 def test_env_axis_is_split_and_learner_replicated(report):
