@@ -1,0 +1,32 @@
+#!/usr/bin/env bash
+# docs/TABLE1.md on the GPU, a group of cells per device call (each under 10 minutes):
+#   bash bench/gpu_table1.sh state state-sparse state+demos state-sparse+demos
+#   PARALLEL=4 bash bench/gpu_table1.sh curl curl+demos image image+demos
+#   bash bench/gpu_table1.sh boxes boxes+demos pixel pixel+demos   # trains the shared detector first
+# Carry .whl and runs/table1: the cells finished by earlier calls. Each call's $OUT/table1.tgz
+# holds every finished cell's small files (result.json, command.txt, train.log, run/metrics.csv;
+# never checkpoints), rewritten every 20 s, so a call cut short keeps the cells it finished:
+# unpack it here (`tar -xzf /work/.device/N/table1.tgz`) before the next call and
+# `python -m mjx_reach.table1 --report-only` rewrites the table from them. A cell cut short starts
+# over on the next call (its checkpoints stay on the machine). The device returns at most 8 files.
+source bench/gpu_setup.sh
+OUT_DIR=runs/table1
+
+pack() {  # the finished cells' small files, and the table, into $OUT
+  local files=()
+  for cell in "$OUT_DIR"/*/; do
+    cell=${cell%/}
+    [ -f "$cell/result.json" ] || continue
+    files+=("$cell/result.json" "$cell/command.txt" "$cell/train.log" "$cell/run/metrics.csv")
+  done
+  [ ${#files[@]} -gt 0 ] || return 0
+  tar -czf "$OUT/table1.tgz.part" "${files[@]}" && mv "$OUT/table1.tgz.part" "$OUT/table1.tgz"
+  cp docs/TABLE1.md docs/table1.png "$OUT/" 2>/dev/null || true
+}
+
+(while sleep 20; do pack; done) &
+packer=$!
+python3 -m mjx_reach.table1 --out "$OUT_DIR" --parallel "${PARALLEL:-4}" --cells "$@" 2>&1 \
+  | tee -a "$OUT/table1.log"
+kill "$packer" 2>/dev/null
+pack
