@@ -6,7 +6,8 @@ keys, large uint8 replay buffers) saved with the run's config as JSON beside it,
 read the config first, build an abstract state from it, then restore into that.
 
 The checkpoints of a run live in `checkpoint_dir(logdir)`; the rest of the run directory (its
-layout, and when it may be cleared or continued) is `run_dir.py`'s. Inside it::
+layout, and when it may be cleared or continued) is `run_dir.py`'s, and the checks a restore
+makes and the errors it raises are `checkpoint_checks.py`'s. Inside it::
 
     checkpoints/
       <step>/                one checkpoint, e.g. checkpoints/20000/
@@ -32,7 +33,6 @@ Notes on Orbax 0.12.8 that this module relies on or guards against:
 from __future__ import annotations
 
 import dataclasses
-import json
 import logging
 import math
 import os
@@ -45,18 +45,24 @@ from typing import Any, TypeVar
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import orbax.checkpoint as ocp
+
+from mjx_reach.checkpoint_checks import (
+    CheckpointError,
+    as_step,
+    check_against_metadata,
+    check_json,
+    check_restored,
+    corrupt,
+    describe,
+    is_key_dtype,
+    listing,
+)
 
 T = TypeVar("T")
 PathLike = str | os.PathLike
 
 CHECKPOINT_SUBDIR = "checkpoints"
-_MAX_LISTED = 8
-
-
-class CheckpointError(RuntimeError):
-    """A checkpoint cannot be saved, found or restored; the message says why and how to fix it."""
 
 
 def checkpoint_dir(logdir: PathLike) -> Path:
@@ -72,7 +78,7 @@ def abstract_state(state: T) -> T:
     """
 
     def leaf(x: Any) -> Any:
-        if _is_key_dtype(getattr(x, "dtype", None)):
+        if is_key_dtype(getattr(x, "dtype", None)):
             return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=getattr(x, "sharding", None))
         return ocp.utils.to_shape_dtype_struct(x)
 
@@ -118,8 +124,8 @@ class CheckpointSaver:
             CheckpointError: the config is not JSON, the step is not newer than the latest
                 checkpoint, or a previous asynchronous save failed.
         """
-        step = _as_step(step)
-        config = _check_json(config)
+        step = as_step(step)
+        config = check_json(config)
         latest = self._manager.latest_step()
         if latest is not None and step <= latest:
             raise CheckpointError(
@@ -135,7 +141,7 @@ class CheckpointSaver:
             saved = self._manager.save(step, args=args)
         except Exception as e:
             raise CheckpointError(
-                f"Saving step {step} in {self.directory} failed ({_describe(e)}). Fix: check the "
+                f"Saving step {step} in {self.directory} failed ({describe(e)}). Fix: check the "
                 f"disk (space, permissions) and that the state holds only arrays."
             ) from e
         if not saved:
@@ -147,7 +153,7 @@ class CheckpointSaver:
             self._manager.wait_until_finished()
         except Exception as e:
             raise CheckpointError(
-                f"An asynchronous save in {self.directory} failed ({_describe(e)}). Fix: check the "
+                f"An asynchronous save in {self.directory} failed ({describe(e)}). Fix: check the "
                 f"disk (space, permissions); the last complete checkpoint is still usable."
             ) from e
 
@@ -237,11 +243,11 @@ def load_config(directory: PathLike, step: int | None = None) -> dict[str, Any]:
         restored = manager.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))
         config = restored.config
     except Exception as e:
-        raise _corrupt(path, step, manager.all_steps(), "its config", e) from e
+        raise corrupt(path, step, manager.all_steps(), "its config", e) from e
     finally:
         manager.close()
     if not isinstance(config, dict):
-        raise _corrupt(path, step, [], "its config", TypeError(f"a {type(config).__name__}"))
+        raise corrupt(path, step, [], "its config", TypeError(f"a {type(config).__name__}"))
     return config
 
 
@@ -270,21 +276,21 @@ def restore(
     target = _drop_empty(full_target)
     manager = _reader(path)
     try:
-        _check_against_metadata(manager, path, step, target)
+        check_against_metadata(manager, path, step, target)
         args = ocp.args.Composite(
             state=ocp.args.StandardRestore(target), config=ocp.args.JsonRestore()
         )
         try:
             restored = manager.restore(step, args=args)
         except Exception as e:
-            raise _corrupt(path, step, manager.all_steps(), "it", e) from e
+            raise corrupt(path, step, manager.all_steps(), "it", e) from e
     finally:
         manager.close()
     state = _fill_empty(full_target, jax.tree.map(_rewrap_key, target, restored.state))
-    _check_restored(path, step, full_target, state)
+    check_restored(path, step, full_target, state)
     config = restored.config
     if not isinstance(config, dict):
-        raise _corrupt(path, step, [], "its config", TypeError(f"a {type(config).__name__}"))
+        raise corrupt(path, step, [], "its config", TypeError(f"a {type(config).__name__}"))
     return state, config, step
 
 
@@ -365,104 +371,13 @@ def _find_step(directory: PathLike, step: int | None) -> tuple[Path, int]:
         )
     if step is None:
         return path, steps[-1]
-    step = _as_step(step)
+    step = as_step(step)
     if step not in steps:
         raise CheckpointError(
             f"No checkpoint for step {step} in {path}; it holds steps {steps}. Fix: pass one of "
             "them as --step (step=...), or leave --step out (step=None) for the latest."
         )
     return path, step
-
-
-def _corrupt(path: Path, step: int, steps: list[int], what: str, e: Exception) -> CheckpointError:
-    older = [s for s in steps if s < step]
-    fallback = ""
-    if older:  # eval and export read an older step without deleting anything
-        last = older[-1]
-        fallback = f", step {last} (eval and export take --step {last}; step={last} in code)"
-    return CheckpointError(
-        f"Checkpoint {path / str(step)} is corrupt or incomplete: reading {what} failed "
-        f"({_describe(e)}). Fix: delete {path / str(step)} to go back to the previous "
-        f"checkpoint{fallback}, or retrain."
-    )
-
-
-def _check_against_metadata(manager: ocp.CheckpointManager, path: Path, step: int, target: Any):
-    """Compare the stored tree with the target before reading data (Orbax would cast dtypes)."""
-    try:
-        stored = manager.item_metadata(step)["state"].tree
-        stored_leaves = _flat(stored)
-    except Exception:
-        return  # unreadable metadata: let the restore itself report the corruption
-    target_leaves = {k: _storage_spec(v) for k, v in _flat(target).items()}
-    stored_leaves = {k: _spec(v) for k, v in stored_leaves.items()}
-    _raise_if_differ(path, step, stored_leaves, target_leaves)
-
-
-def _check_restored(path: Path, step: int, target: Any, state: Any) -> None:
-    target_leaves = {k: _storage_spec(v) for k, v in _flat(target).items()}
-    state_leaves = {k: _storage_spec(v) for k, v in _flat(state).items()}
-    _raise_if_differ(path, step, state_leaves, target_leaves)
-
-
-def _raise_if_differ(path: Path, step: int, stored: dict, target: dict) -> None:
-    missing = sorted(k for k in target if k not in stored)
-    extra = sorted(k for k in stored if k not in target)
-    differ = sorted(
-        f"{k}: checkpoint {_fmt(stored[k])} vs target {_fmt(target[k])}"
-        for k in target
-        if k in stored and None not in (stored[k], target[k]) and stored[k] != target[k]
-    )
-    if not (missing or extra or differ):
-        return
-    parts = []
-    if missing:
-        parts.append(f"in the target but not the checkpoint: {listing(missing)}")
-    if extra:
-        parts.append(f"in the checkpoint but not the target: {listing(extra)}")
-    if differ:
-        parts.append(f"shape/dtype differ: {listing(differ)}")
-    raise CheckpointError(
-        f"Checkpoint {path / str(step)} does not match the abstract target; "
-        + "; ".join(parts)
-        + ". Fix: use the mjx_reach version that saved it, or start a new run; in code, build "
-        "the abstract state from the config saved with it (load_config(directory, step))."
-    )
-
-
-def _flat(tree: Any) -> dict[str, Any]:
-    leaves, _ = jax.tree_util.tree_flatten_with_path(tree)
-    return {".".join(_key_name(k) for k in keys): leaf for keys, leaf in leaves}
-
-
-def _key_name(key: Any) -> str:
-    for attr in ("key", "name", "idx"):
-        if hasattr(key, attr):
-            return str(getattr(key, attr))
-    return str(key)
-
-
-def _spec(leaf: Any) -> tuple[tuple[int, ...], str] | None:
-    """(shape, dtype) of a stored leaf's metadata, None when it has none."""
-    shape, dtype = getattr(leaf, "shape", None), getattr(leaf, "dtype", None)
-    if shape is None or dtype is None:
-        return None
-    return tuple(int(d) for d in shape), str(np.dtype(dtype))
-
-
-def _storage_spec(leaf: Any) -> tuple[tuple[int, ...], str] | None:
-    """(shape, dtype) a leaf is stored as: typed keys as their uint32 key data."""
-    dtype = getattr(leaf, "dtype", None)
-    if _is_key_dtype(dtype):
-        data = jax.eval_shape(jax.random.key_data, jax.ShapeDtypeStruct(leaf.shape, dtype))
-        return tuple(data.shape), str(data.dtype)
-    if dtype is None or getattr(leaf, "shape", None) is None:
-        return None
-    return tuple(int(d) for d in leaf.shape), str(np.dtype(dtype))
-
-
-def _fmt(spec: tuple[tuple[int, ...], str] | None) -> str:
-    return "?" if spec is None else f"{spec[1]}{list(spec[0])}"
 
 
 def _is_empty(leaf: Any) -> bool:
@@ -501,48 +416,6 @@ def _with_sharding(leaf: Any) -> Any:
 def _rewrap_key(target: Any, value: Any) -> Any:
     """Restored raw key data where the target asks for a typed key: wrap it with its impl."""
     dtype = getattr(target, "dtype", None)
-    if _is_key_dtype(dtype) and not _is_key_dtype(getattr(value, "dtype", None)):
+    if is_key_dtype(dtype) and not is_key_dtype(getattr(value, "dtype", None)):
         return jax.random.wrap_key_data(value, dtype=dtype)
     return value
-
-
-def _is_key_dtype(dtype: Any) -> bool:
-    return dtype is not None and jax.dtypes.issubdtype(dtype, jax.dtypes.prng_key)
-
-
-def _as_step(step: Any) -> int:
-    value = int(step)
-    if value != step or value < 0:
-        raise CheckpointError(f"A checkpoint step must be a non-negative integer, got {step!r}.")
-    return value
-
-
-def _check_json(config: Mapping[str, Any]) -> dict[str, Any]:
-    if not isinstance(config, Mapping):
-        raise CheckpointError(
-            f"The config must be a dict, got {type(config).__name__}. Fix: pass "
-            "dataclasses.asdict(cfg)."
-        )
-    try:
-        json.dumps(config)
-    except (TypeError, ValueError) as e:
-        raise CheckpointError(
-            f"The config is not JSON-serialisable ({e}). Fix: pass plain numbers, strings, bools, "
-            "None, lists and dicts (dataclasses.asdict(cfg); convert arrays with .tolist())."
-        ) from e
-    return dict(config)
-
-
-def listing(items: list[str]) -> str:
-    """`[a, b, ...]` of at most 8 items and how many more: for the messages here and in
-    `run_dir.py`."""
-    shown = ", ".join(items[:_MAX_LISTED])
-    more = f" and {len(items) - _MAX_LISTED} more" if len(items) > _MAX_LISTED else ""
-    return f"[{shown}{more}]"
-
-
-def _describe(e: BaseException) -> str:
-    text = " ".join(str(e).split())
-    if len(text) > 300:
-        text = text[:300] + "..."
-    return f"{type(e).__name__}: {text}"

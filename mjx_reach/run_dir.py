@@ -20,14 +20,8 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
-from mjx_reach.checkpoint import (
-    CHECKPOINT_SUBDIR,
-    CheckpointError,
-    PathLike,
-    checkpoint_dir,
-    latest_step,
-    listing,
-)
+from mjx_reach.checkpoint import CHECKPOINT_SUBDIR, PathLike, checkpoint_dir, latest_step
+from mjx_reach.checkpoint_checks import CheckpointError, listing
 
 RUN_MARKER = ".mjx_reach_run"
 # Entries that mark a directory as a run directory, which `overwrite=True` may clear.
