@@ -41,8 +41,9 @@ from mjx_reach import (
     sharding,
     training,
 )
-from mjx_reach.env import EnvConfig, ReachEnv, VecReachEnv
+from mjx_reach.env import EnvConfig, ReachEnv
 from mjx_reach.randomize import Part, Preset
+from mjx_reach.vec_env import VecReachEnv
 
 
 @dataclasses.dataclass(frozen=True)

@@ -44,7 +44,8 @@ from flax import linen
 
 from mjx_reach import brax as mjx_brax
 from mjx_reach import evaluation
-from mjx_reach.env import EnvConfig, ReachEnv, VecReachEnv
+from mjx_reach.env import EnvConfig, ReachEnv
+from mjx_reach.vec_env import VecReachEnv
 
 WINDOW = 1_000  # train.py's success window
 

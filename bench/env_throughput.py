@@ -37,7 +37,8 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 from mjx_reach import randomize  # noqa: E402
-from mjx_reach.env import CAMERAS, EnvConfig, ReachEnv, VecReachEnv  # noqa: E402
+from mjx_reach.env import CAMERAS, EnvConfig, ReachEnv  # noqa: E402
+from mjx_reach.vec_env import VecReachEnv  # noqa: E402
 
 RANDOMIZED = " + randomize"  # suffix of a randomised column's name
 

@@ -28,7 +28,8 @@ import jax.numpy as jnp
 
 from mjx_reach.detector.boxes import corners_to_center
 from mjx_reach.detector.model import Detector, make_detect
-from mjx_reach.env import CAMERAS, DETECTOR_CAMERA, ReachEnv, State, VecReachEnv
+from mjx_reach.env import CAMERAS, DETECTOR_CAMERA, ReachEnv, State
+from mjx_reach.vec_env import VecReachEnv
 
 DETECT_EVERY = 5
 """Control steps between two detections of the boxes pipeline (the paper's 5)."""

@@ -7,10 +7,8 @@ the config asks for them, two 64x64 RGB camera frames (front, wrist). Actions ar
 velocities, given in [-1, 1] and scaled to the UR3's limits (180 deg/s base/shoulder/elbow,
 360 deg/s wrists).
 
-`ReachEnv.reset/step` handle one env and `jax.vmap` over a batch; `VecReachEnv` is the batched
-helper for training: it renders all envs at once (so the Warp backend can be used) and resets
-finished envs on the step after they end ("next-step" auto-reset), so the terminal observation of
-every episode is seen once and no frame is rendered twice.
+`ReachEnv.reset/step` handle one env and `jax.vmap` over a batch; `vec_env.VecReachEnv` is the
+batched helper for training (all envs rendered at once, next-step auto-reset).
 
 `ReachEnv` also follows the Brax (`brax.envs.Env`) and MuJoCo Playground (`MjxEnv`) interface: its
 state is Playground's (`data`, `obs`, `reward`, `done`, `metrics`, `info`), the episode's step
@@ -23,7 +21,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable
 from importlib import resources
-from typing import Any, Literal, Protocol
+from typing import Any, Literal
 
 import jax
 import jax.numpy as jnp
@@ -32,9 +30,8 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
-from mjx_reach import randomize, render, renderers
+from mjx_reach import randomize, render
 from mjx_reach.randomize import RandomizeConfig
-from mjx_reach.sharding import per_env_shard
 
 ARM_JOINTS = ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3")
 CAMERAS = ("front", "wrist")
@@ -291,7 +288,7 @@ class ReachEnv:
         (`info["reset_step"]` 1) and `metrics["nan_resets"]` counts it.
         """
         stepped, blew_up = self.advance(state, action)
-        return _select(blew_up, self.restart(state, stepped, blew_up), stepped)
+        return select_state(blew_up, self.restart(state, stepped, blew_up), stepped)
 
     def restart(self, state: State, stepped: State, blew_up: jax.Array) -> State:
         """A fresh episode from `state`'s reset key, carrying the NaN count (and old frame).
@@ -466,83 +463,12 @@ def _pixels_of(obs: dict[str, jax.Array]) -> dict[str, jax.Array]:
     return {k: v for k, v in obs.items() if k == "pixels" or k.startswith("pixels/")}
 
 
-def _select(pred: jax.Array, on_true: State, on_false: State) -> State:
-    """Per-env `where` over whole states; `pred` has the batch shape of `on_true.done`."""
+def select_state(pred: jax.Array, on_true: State, on_false: State) -> State:
+    """Per-env `where` over whole states; `pred` has the batch shape of `on_true.done` (one
+    env's physics blow-up here, ended episodes in `vec_env.VecReachEnv`)."""
 
     def pick(a: jax.Array, b: jax.Array) -> jax.Array:
         p = jnp.reshape(pred, pred.shape + (1,) * (a.ndim - pred.ndim))
         return jnp.where(p, a, b)
 
     return jax.tree.map(pick, on_true, on_false)
-
-
-class VecEnv(Protocol):
-    """What training, demos and evaluation need of a batch of envs (`VecReachEnv` or a wrapper
-    of it such as `detector_obs.DetectorObsEnv`)."""
-
-    env: ReachEnv
-    num_envs: int
-
-    def reset(self, key: jax.Array) -> State: ...
-
-    def step(self, state: State, action: jax.Array) -> State: ...
-
-
-class VecReachEnv:
-    """`num_envs` reach envs stepped together, with next-step auto-reset and batched rendering.
-
-    A state with `done` is returned as is (its obs is the terminal observation); on the next
-    `step` that env is reset instead of stepped, its action ignored, and `info["reset_step"]` is 1
-    so training drops that transition.
-    """
-
-    def __init__(self, env: ReachEnv, num_envs: int):
-        if num_envs < 1:
-            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
-        self.env = env
-        self.num_envs = num_envs
-        cfg = env.config
-        self._render = (
-            renderers.make_batch_renderer(
-                env.mj_model,
-                cfg.image_size,
-                cfg.image_size,
-                num_envs,
-                backend=cfg.render_backend,
-                cameras=CAMERAS,
-            )
-            if cfg.render
-            else None
-        )
-
-    def reset(self, key: jax.Array) -> State:
-        """Reset all envs; `key` is split into one key per env."""
-        keys = jax.random.split(key, self.num_envs)
-        return self._with_pixels(jax.vmap(self.env.reset_physics)(keys))
-
-    def step(self, state: State, action: jax.Array) -> State:
-        """Step all envs with `action` (num_envs, 6); envs that ended last step start over."""
-        # One reset per env and step serves both ended episodes and physics blow-ups.
-        stepped, blew_up = jax.vmap(self.env.advance)(state, action)
-        fresh = jax.vmap(self.env.restart)(state, stepped, blew_up)
-        return self._with_pixels(_select((state.done > 0) | blew_up, fresh, stepped))
-
-    def _with_pixels(self, state: State) -> State:
-        if self._render is None:
-            return state
-        rand = self.env.randomizer
-        data, look = state.data, None
-        if rand is not None:  # the episode's cameras and look
-            draws = state.info[randomize.INFO_KEY]
-            data, look = jax.vmap(rand.view)(data, draws), draws.look
-
-        def draw(batch: tuple[mjx.Data, render.Look | None]) -> jax.Array:
-            data, look = batch
-            return (self._render(data) if look is None else self._render(data, look)).rgb
-
-        if self.env.config.render_backend != "warp":  # Warp is built for all envs at once
-            draw = per_env_shard(draw)
-        rgb = draw((data, look))
-        if rand is not None:
-            rgb = jax.vmap(rand.develop)(rgb, draws, state.info["step"])
-        return state.replace(obs={**state.obs, **self.env.pixel_obs(rgb)})

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 
 from mjx_reach import sac, training
-from mjx_reach.env import VecEnv
+from mjx_reach.vec_env import VecEnv
 
 EVAL_SEED = 1_000_003
 """Seed of the evaluation episodes (`train.py eval --seed`, and the end of every training run):

@@ -46,9 +46,8 @@ from mjx_reach.env import (
     VELOCITY_LIMITS,
     ReachEnv,
     State,
-    VecEnv,
-    VecReachEnv,
 )
+from mjx_reach.vec_env import VecEnv, VecReachEnv
 
 
 @dataclasses.dataclass(frozen=True)

@@ -30,8 +30,9 @@ from mjx_reach import curl, expert, replay, sac
 from mjx_reach.detector.model import Detector
 from mjx_reach.detector.saved import TRAIN_HINT
 from mjx_reach.detector_obs import DetectorObsEnv
-from mjx_reach.env import EnvConfig, ReachEnv, State, VecReachEnv
+from mjx_reach.env import EnvConfig, ReachEnv, State
 from mjx_reach.pipelines import Pipeline, get_pipeline
+from mjx_reach.vec_env import VecReachEnv
 
 T = TypeVar("T")
 

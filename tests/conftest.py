@@ -16,7 +16,8 @@ os.environ["MJX_REACH_COMPILE_CACHE"] = "off"
 import pytest  # noqa: E402
 from jit_count import CountingJit  # noqa: E402
 
-from mjx_reach.env import EnvConfig, ReachEnv, VecReachEnv
+from mjx_reach.env import EnvConfig, ReachEnv
+from mjx_reach.vec_env import VecReachEnv
 
 NUM_ENVS = 4
 

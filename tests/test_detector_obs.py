@@ -18,7 +18,8 @@ from mjx_reach import detector_obs, sac, training
 from mjx_reach.detector.config import ModelConfig
 from mjx_reach.detector.model import Detections, Detector, init_params
 from mjx_reach.detector_obs import DETECT_EVERY, HISTORY, DetectorObsEnv
-from mjx_reach.env import EnvConfig, ReachEnv, VecReachEnv
+from mjx_reach.env import EnvConfig, ReachEnv
+from mjx_reach.vec_env import VecReachEnv
 
 FAST_COMPILE = {"xla_backend_optimization_level": 0}
 SIZE = 32

@@ -62,7 +62,10 @@ def test_the_env_loop_imports_only_the_detectors_config_boxes_and_model():
 
 
 def test_low_rooms_stay_below_training():
-    for low in ("checkpoint", "run_dir", "sharding", "render", "render_pallas", "randomize", "env"):
+    for low in (
+        "checkpoint", "checkpoint_checks", "run_dir", "sharding", "render", "render_pallas",
+        "randomize", "env", "vec_env",
+    ):  # fmt: skip
         assert "mjx_reach.training" not in GRAPH[f"mjx_reach.{low}"], low
     assert "mjx_reach.renderers" not in GRAPH["mjx_reach.render_pallas"]
     assert "mjx_reach.render_pallas" not in GRAPH["mjx_reach.render"]

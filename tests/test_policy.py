@@ -38,8 +38,9 @@ from mjx_reach.detector.boxes import corners_to_center
 from mjx_reach.detector.config import InferenceConfig, ModelConfig
 from mjx_reach.detector.model import Detector, init_params, make_detect
 from mjx_reach.detector_obs import HEAD, DetectorObsEnv
-from mjx_reach.env import VELOCITY_LIMITS, EnvConfig, ReachEnv, VecReachEnv
+from mjx_reach.env import VELOCITY_LIMITS, EnvConfig, ReachEnv
 from mjx_reach.pipelines import get_pipeline, make_image_encoder
+from mjx_reach.vec_env import VecReachEnv
 
 ROOT = Path(__file__).resolve().parents[1]
 FAST_COMPILE = {"xla_backend_optimization_level": 0}

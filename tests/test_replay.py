@@ -94,9 +94,9 @@ def test_wrap_around_and_consistency():
 
 
 class FakeVecEnv:
-    """Next-step auto-reset like `env.VecReachEnv`: env e runs episodes of 2 + e steps; even envs
-    end in a true terminal, odd ones in a timeout. A `done` state is returned as is; the next step
-    resets it (reward 0, done 0, `reset_step` 1). Obs: episode id and global step."""
+    """Next-step auto-reset like `vec_env.VecReachEnv`: env e runs episodes of 2 + e steps; even
+    envs end in a true terminal, odd ones in a timeout. A `done` state is returned as is; the next
+    step resets it (reward 0, done 0, `reset_step` 1). Obs: episode id and global step."""
 
     def __init__(self):
         self.length = 2 + np.arange(E)
@@ -190,9 +190,10 @@ def test_reset_transitions_are_never_sampled():
 def test_reach_env_transitions_stay_within_episodes():
     """The real env's next-step auto-reset: obs and next_obs share the episode's ball."""
     from mjx_reach import env as reach
+    from mjx_reach.vec_env import VecReachEnv
 
     cfg = reach.EnvConfig(episode_length=3, n_substeps=1)
-    vec = reach.VecReachEnv(reach.ReachEnv(cfg), num_envs=2)
+    vec = VecReachEnv(reach.ReachEnv(cfg), num_envs=2)
     reset, step = jax.jit(vec.reset), jax.jit(vec.step)
     state = reset(jax.random.key(0))
     action = jnp.zeros((2, 6))

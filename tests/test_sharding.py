@@ -37,7 +37,8 @@ SCRIPT = textwrap.dedent(
     import numpy as np
 
     from mjx_reach import checkpoint, sac, sharding, training
-    from mjx_reach.env import EnvConfig, ReachEnv, VecReachEnv
+    from mjx_reach.env import EnvConfig, ReachEnv
+    from mjx_reach.vec_env import VecReachEnv
 
     RTOL, ATOL, EPOCHS = {rtol}, {atol}, {epochs}
     FAST_COMPILE = {{"xla_backend_optimization_level": 0}}
