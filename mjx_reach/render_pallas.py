@@ -49,19 +49,9 @@ from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as pltriton
 from mujoco import mjx
 
-from mjx_reach import render
-from mjx_reach.render import (
-    BOX,
-    CAPSULE,
-    CYLINDER,
-    DEFAULT_CAMERAS,
-    ELLIPSOID,
-    LAM_BITS,
-    PLANE,
-    SPHERE,
-    Frames,
-    Scene,
-)
+from mjx_reach import render, render_hits
+from mjx_reach.render import DEFAULT_CAMERAS, LAM_BITS, Frames, Scene
+from mjx_reach.render_hits import BOX, CAPSULE, CYLINDER, ELLIPSOID, PLANE, SPHERE
 
 # (rows, cols) per program, powers of two (Triton block shapes), and warps per program: the best
 # of a sweep on one H100 at 8192 envs (bench/render_only.py, docs/PERFORMANCE.md).
@@ -383,13 +373,13 @@ def _geom_key(scene: Scene, g: int, gtype: int, size, q, x, y) -> jax.Array:
     per-geom step, the same closed-form tests, with the key's order moved onto int32."""
     low, base, shift = render.key_layout(scene)
     if gtype == SPHERE:
-        t, hit, lam = render.hit_sphere(x, y, q)
+        t, hit, lam = render_hits.hit_sphere(x, y, q)
     else:
         # Ray direction in the geom frame: M @ (x, y, -1).
         dx = q[0] * x + q[1] * y - q[2]
         dy = q[3] * x + q[4] * y - q[5]
         dz = q[6] * x + q[7] * y - q[8]
-        t, hit, lam = render.GEOM_FRAME_TESTS[gtype](dx, dy, dz, q[9:], size)
+        t, hit, lam = render_hits.GEOM_FRAME_TESTS[gtype](dx, dy, dz, q[9:], size)
     lam_q = (jnp.clip(lam, 0.0, 1.0) * float((1 << LAM_BITS) - 1) + 0.5).astype(jnp.int32)
     # For a valid t (znear < t < zfar) the difference is >= 0, so the arithmetic shift is the
     # logical one of the uint32 key; invalid t are dropped below.

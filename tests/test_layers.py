@@ -64,9 +64,10 @@ def test_the_env_loop_imports_only_the_detectors_config_boxes_and_model():
 def test_low_rooms_stay_below_training():
     for low in (
         "checkpoint", "checkpoint_checks", "run_dir", "sharding", "render", "render_pallas",
-        "randomize", "env", "vec_env",
+        "render_hits", "randomize", "env", "vec_env",
     ):  # fmt: skip
         assert "mjx_reach.training" not in GRAPH[f"mjx_reach.{low}"], low
     assert "mjx_reach.renderers" not in GRAPH["mjx_reach.render_pallas"]
     assert "mjx_reach.render_pallas" not in GRAPH["mjx_reach.render"]
     assert GRAPH["mjx_reach.randomize"] == {"mjx_reach.render"}  # below the env, beside the casters
+    assert GRAPH["mjx_reach.render_hits"] == set()  # the hit tests: the casters' shared floor
