@@ -3,8 +3,8 @@
 A policy is anything with Brax's signature `(obs, key) -> (action, extras)`: the project's SAC
 (`sac.make_policy`) or a Brax-trained one (`make_policy(params, deterministic=True)` of
 `brax.training.agents.ppo.train`), so both are scored by the same success metric.
-`evaluate_agent` scores a run's SAC agent on its own pipeline: `train.py eval` and the greedy
-evaluation at the end of every training run.
+`evaluate_agent` scores a run's SAC agent on its own pipeline, and `greedy_evaluation` every seed's
+agent of a run: `train.py eval` and the greedy evaluation at the end of every training run.
 """
 
 from __future__ import annotations
@@ -16,6 +16,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from mjx_reach import sac, training
 from mjx_reach.vec_env import VecEnv
@@ -125,3 +126,17 @@ def evaluate_agent(
         "eval/success_rate": jnp.mean(out["reached"].reshape(-1)[:episodes]),
         "eval/final_distance": jnp.mean(out["final_distance"].reshape(-1)[:episodes]),
     }
+
+
+def greedy_evaluation(
+    trainer: training.Trainer, agents: sac.SACState, episodes: int, key: jax.Array
+) -> dict[str, np.ndarray]:
+    """`evaluate_agent` of the greedy policy of every seed's agent (`agents` has the seed axis),
+    on the same episodes; compiled with the agents as an argument (not constants baked into the
+    program). Host arrays, one value per seed."""
+
+    def one(agent: sac.SACState) -> dict[str, jax.Array]:
+        return evaluate_agent(trainer, agent, episodes, key)
+
+    run = jax.jit(training.over_seeds(one, trainer.config.seeds, trainer.seeds_batched))
+    return {k: np.asarray(v) for k, v in jax.device_get(run(agents)).items()}

@@ -153,6 +153,14 @@ def seed_summary(
     return summary
 
 
+def seed_spread(rates: np.ndarray) -> str:
+    """`91.0%`, or for several seeds their mean and range: `91.0% (84.2-97.1%, 3 seeds)`."""
+    rates = np.asarray(rates).reshape(-1)
+    if rates.size == 1:
+        return f"{float(rates[0]):.1%}"
+    return f"{rates.mean():.1%} ({rates.min():.1%}-{rates.max():.1%}, {rates.size} seeds)"
+
+
 def seed_values(columns: Mapping[str, np.ndarray], key: str) -> np.ndarray | None:
     """(rows, N) of the `<key>/seed<k>` columns of a read metrics CSV; None if it has none."""
     present = []

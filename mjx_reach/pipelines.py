@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
+from typing import Literal
 
 import flax.linen as nn
 
@@ -103,6 +104,10 @@ PIPELINES: dict[str, Pipeline] = {
     "boxes": detector_pipeline("boxes", "boxes"),
     "pixel": detector_pipeline("pixel", "ball_px", demo_aim="ray"),
 }
+
+
+PipelineName = Literal[tuple(PIPELINES)]  # type: ignore[valid-type]
+"""The name of a pipeline of `PIPELINES`, as a type: `train.py --pipeline` lists them as choices."""
 
 
 def get_pipeline(name: str) -> Pipeline:

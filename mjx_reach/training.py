@@ -31,7 +31,7 @@ from mjx_reach.detector.model import Detector
 from mjx_reach.detector.saved import TRAIN_HINT
 from mjx_reach.detector_obs import DetectorObsEnv
 from mjx_reach.env import EnvConfig, ReachEnv, State
-from mjx_reach.pipelines import Pipeline, get_pipeline
+from mjx_reach.pipelines import Pipeline, PipelineName, get_pipeline
 from mjx_reach.vec_env import VecReachEnv
 
 T = TypeVar("T")
@@ -41,7 +41,7 @@ T = TypeVar("T")
 class TrainConfig:
     """How one training run collects, learns and counts. Frozen and JSON-able (checkpoints)."""
 
-    pipeline: str = "state"
+    pipeline: PipelineName = "state"
     """Observation route into SAC: `state` (joints + privileged tip and ball positions), `image`
     (joints + both cameras, conv encoder trained by the critic), `curl` (the same + CURL's
     contrastive loss), `boxes` or `pixel` (joints + a frozen detector's head-ball distances or
@@ -99,9 +99,7 @@ class TrainConfig:
 
 def _named(field: str) -> str:
     """A `TrainConfig` field as train.py's flag and its Python name, for error messages (every
-    field but `success_window` is a flag of the same name)."""
-    if field == "success_window":
-        return f"TrainConfig.{field}"
+    field is a flag of the same name, `mjx_reach.cli.TrainArgs`)."""
     return f"--{field.replace('_', '-')} (TrainConfig.{field})"
 
 

@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 
 from mjx_reach import logs, randomize, runs
+from mjx_reach.cli import EvalArgs, TrainArgs, TrainFlags, build_configs, eval_env_config
 from mjx_reach.detector.config import ModelConfig
 from mjx_reach.detector.model import Detector, init_params
 from mjx_reach.detector.saved import save_detector
@@ -154,8 +155,8 @@ def test_bad_value_with_overwrite_keeps_the_old_run(capsys, tmp_path):
     [("curl", runs.PIXEL_BUFFER_SIZE), ("image", runs.PIXEL_BUFFER_SIZE), ("pixel", None)],
 )
 def test_replay_capacity_is_cut_only_where_frames_are_stored(pipeline, capacity):
-    args = train.TrainArgs(pipeline=pipeline, detector=Path("det") if pipeline == "pixel" else None)
-    _, _, sac_config = train.build_configs(args)
+    args = TrainArgs(TrainFlags(pipeline=pipeline, detector="det" if pipeline == "pixel" else None))
+    _, _, sac_config = build_configs(args)
     preset = runs.default_sac_config().buffer_size
     assert sac_config.buffer_size == (preset if capacity is None else capacity)
 
@@ -169,21 +170,19 @@ def test_replay_capacity_is_cut_only_where_frames_are_stored(pipeline, capacity)
     ],
 )
 def test_behaviour_cloning_lowers_the_entropy_target_unless_given(flags, target):
-    args = train.TrainArgs(demos=4, demo_mode="separate", **flags)
-    _, _, sac_config = train.build_configs(args)
+    args = TrainArgs(TrainFlags(demos=4, demo_mode="separate"), **flags)
+    _, _, sac_config = build_configs(args)
     assert sac_config.target_entropy == target
 
 
 def test_randomize_flags_give_the_env_its_ranges():
-    args = train.TrainArgs(pipeline="curl", randomize="default", randomize_scale=1.5)
-    _, env_config, _ = train.build_configs(args)
+    args = TrainArgs(TrainFlags(pipeline="curl"), randomize="default", randomize_scale=1.5)
+    _, env_config, _ = build_configs(args)
     assert env_config.randomize == randomize.PRESETS["default"].scaled(1.5)
-    clean = train.eval_env_config(train.EvalArgs(checkpoint=Path("run")), env_config)
+    clean = eval_env_config(EvalArgs(checkpoint=Path("run")), env_config)
     assert clean == dataclasses.replace(env_config, randomize=randomize.RandomizeConfig())
-    light = train.EvalArgs(checkpoint=Path("run"), randomize="train", randomize_only=("light",))
-    assert train.eval_env_config(light, env_config).randomize == env_config.randomize.only(
-        ["light"]
-    )
+    light = EvalArgs(checkpoint=Path("run"), randomize="train", randomize_only=("light",))
+    assert eval_env_config(light, env_config).randomize == env_config.randomize.only(["light"])
 
 
 def test_eval_under_randomisation_needs_frames(capsys, tiny_run):

@@ -8,7 +8,6 @@ updating SAC): this checks the runner, not learning.
 
 from __future__ import annotations
 
-import importlib.util
 import os
 import signal
 import subprocess
@@ -19,33 +18,26 @@ from pathlib import Path
 import pytest
 import tyro
 
-from mjx_reach import table1
+from mjx_reach import cli, table1
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = "--steps-per-epoch 50 --batch-size 8 --updates-per-step 1 --checkpoint-every 1"
 
 
-def _train_args():
-    spec = importlib.util.spec_from_file_location("train_for_table1", ROOT / "train.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # tyro looks the dataclasses' module up by name
-    spec.loader.exec_module(module)
-    return module.TrainArgs
-
-
 def test_every_cell_is_a_command_train_py_accepts():
-    train_args = _train_args()
     args = table1.Table1Args(seeds=3, detector=Path("det"))
     for cell in table1.CELLS:
         command = table1.cell_command(cell, args, Path("/shared/det"))
-        parsed = tyro.cli(train_args, args=command[2:])
+        assert command[1] == "train.py"
+        parsed = tyro.cli(cli.TrainArgs, args=command[2:])
         row = table1.row_of(cell)
-        assert parsed.seeds == 3 and parsed.episodes == 3000 and parsed.num_envs == 64
-        assert (parsed.demos == 256) == cell.endswith("+demos")
+        run = parsed.train  # the TrainConfig flags
+        assert run.seeds == 3 and run.episodes == 3000 and run.num_envs == 64
+        assert (run.demos == 256) == cell.endswith("+demos")
         if cell.endswith("+demos"):
-            assert parsed.demo_mode == "separate"
+            assert run.demo_mode == "separate"
         # Every detector cell shares the one detector.
-        assert (parsed.detector == Path("/shared/det")) == row.detector
+        assert (run.detector == "/shared/det") == row.detector
     with pytest.raises(ValueError, match="no cell 'nope'"):
         table1.row_of("nope")
 

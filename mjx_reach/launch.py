@@ -1,0 +1,149 @@
+"""A training run made ready for `train.py`'s host loop, and the check the loop makes.
+
+`build` checks every flag and builds a new run's trainer before anything touches the disk;
+`open_run` then prepares the run directory, reads a resumed run back from its saved config, lays
+the state out over the device mesh (envs split, params replicated, seeds whole) and jits the
+epoch. The loop itself (epochs, logs, checkpoints, the progress bar) is the shell's.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+from mjx_reach import checkpoint, evaluation, run_dir, runs, sharding, training
+from mjx_reach.cli import TrainArgs, build_configs
+
+Epoch = Callable[[training.TrainState], tuple[training.TrainState, dict[str, jax.Array]]]
+"""One jitted epoch of every seed: the state in (donated), the state and (seeds,) metrics out."""
+
+
+def build(args: TrainArgs) -> tuple[jax.sharding.Mesh, training.Trainer | None]:
+    """The device mesh and a new run's trainer (its detector loaded), every flag checked: a
+    rejected command must neither create a run directory nor, with --overwrite, clear an
+    earlier run's. None on --resume: its trainer is the one it was saved with.
+
+    Raises:
+        ValueError: a bad flag (its message names it); CheckpointError: an unusable detector.
+    """
+    train_config, env_config, sac_config = build_configs(args)
+    mesh = sharding.make_mesh(args.devices)
+    if args.resume:
+        return mesh, None
+    sharding.check_divisible(train_config.num_envs, mesh.size)
+    sharding.check_batch_divisible(sac_config.batch_size, mesh.size)
+    trainer = training.Trainer(
+        train_config,
+        env_config,
+        sac_config,
+        curl_config=args.curl,
+        detector=runs.load_detector(train_config),
+    )
+    return mesh, trainer
+
+
+@dataclasses.dataclass(frozen=True)
+class Launch:
+    """A run ready for its host loop."""
+
+    trainer: training.Trainer
+    logdir: Path
+    checkpoints: Path
+    """Its `checkpoint.checkpoint_dir`."""
+    layout: Any
+    """The state's shardings (a `TrainState` of them, with the seed axis)."""
+    epoch: Epoch
+    saved: dict[str, Any] | None
+    """A resumed run's saved config (`checkpoint.load_config`); None for a new run."""
+    removed: tuple[Path, ...] = ()
+    """The unfinished saves deleted on resume (a run killed while saving leaves them)."""
+
+    def init(self) -> training.TrainState:
+        """A new run's state (demos recorded), in its layout."""
+        init = jax.jit(self.trainer.init_seeds, out_shardings=self.layout)
+        return jax.block_until_ready(init(training.seed_keys(self.trainer.config)))
+
+    def restore(self) -> tuple[training.TrainState, int]:
+        """A resumed run's latest checkpoint, read straight into this run's layout (whatever
+        device count saved it), and its epoch."""
+        return runs.restore_run(self.checkpoints, self.trainer, self.saved, shardings=self.layout)
+
+    def config_json(self) -> dict[str, Any]:
+        """The run's configs as saved beside every checkpoint and as `config.json`."""
+        return runs.configs_to_json(self.trainer)
+
+    def evaluate(self, agents: Any, episodes: int) -> dict[str, np.ndarray]:
+        """Each seed's greedy policy on `episodes` episodes no run trained on (`train.py eval`'s
+        default ones): one value per seed."""
+        key = jax.random.key(evaluation.EVAL_SEED)
+        return evaluation.greedy_evaluation(self.trainer, agents, episodes, key)
+
+
+def default_logdir(args: TrainArgs) -> Path:
+    """runs/<pipeline>-<reward>-<time>."""
+    name = f"{args.train.pipeline}-{args.reward}-{time.strftime('%Y%m%d-%H%M%S')}"
+    return Path("runs") / name
+
+
+def open_run(
+    args: TrainArgs,
+    given: frozenset[str],
+    mesh: jax.sharding.Mesh,
+    fresh: training.Trainer | None,
+) -> Launch:
+    """`fresh`'s new run in its directory, or on --resume the saved run (with a new target
+    where --episodes is in `given`, the flags on the command line). Call under `jax.set_mesh`.
+
+    Raises:
+        RunDirError, CheckpointError: the directory cannot be used as asked, or its saved run
+            cannot be read.
+    """
+    logdir = args.logdir or default_logdir(args)
+    run_dir.prepare_run_dir(logdir, overwrite=args.overwrite, resume=args.resume)
+    ckpt_dir = checkpoint.checkpoint_dir(logdir)
+    saved, removed = None, ()
+    if args.resume:
+        removed = tuple(checkpoint.remove_unfinished_saves(ckpt_dir))
+        saved = checkpoint.load_config(ckpt_dir)
+        trainer = runs.trainer_from_json(saved, logdir)
+        if "episodes" in given:
+            config = dataclasses.replace(trainer.config, episodes=args.train.episodes)
+            trainer = dataclasses.replace(trainer, config=config)
+        sharding.check_batch_divisible(trainer.sac_config.batch_size, mesh.size)
+    else:
+        trainer = runs.keep_detector_copy(fresh, logdir)
+    shapes = jax.eval_shape(trainer.init_seeds, training.seed_keys(trainer.config))
+    layout = sharding.train_state_shardings(shapes, mesh, trainer.config.num_envs, seed_axis=True)
+    # Each gradient step's batch split over the devices too (gradients all-reduced).
+    split = sharding.batch_sharding(mesh) if mesh.size > 1 else None
+    epoch = jax.jit(
+        trainer.make_seeds_epoch(split),
+        in_shardings=(layout,),
+        out_shardings=(layout, sharding.replicated(mesh)),
+        donate_argnums=0,
+    )
+    return Launch(trainer, logdir, ckpt_dir, layout, epoch, saved, removed)
+
+
+def check_finite(metrics: dict[str, np.ndarray], epoch: int, last_saved: int | None) -> None:
+    """FloatingPointError on any metric not finite in any seed (`metrics`: (seeds,) arrays),
+    naming the last good checkpoint (`last_saved`, None if none was saved)."""
+    bad = sorted(k for k, v in metrics.items() if not np.all(np.isfinite(v)))
+    if bad:
+        seeds = sorted({int(k) for n in bad for k in np.flatnonzero(~np.isfinite(metrics[n]))})
+        which = f" (seed index {', '.join(map(str, seeds))})" if len(metrics[bad[0]]) > 1 else ""
+        where = (
+            f"the last good checkpoint is epoch {last_saved}"
+            if last_saved
+            else "no checkpoint was saved"
+        )
+        raise FloatingPointError(
+            f"training diverged in epoch {epoch}: {', '.join(bad)} not finite{which}; {where}. "
+            "Try --preset paper, a smaller --batch-size or another --seed."
+        )
