@@ -5,7 +5,8 @@ tile shape and warp count asked for, plus the kernel alone without the decode in
 Warp renderer where warp-lang is installed. Poses are precomputed (random joint angles and ball
 positions); each timed call is one jitted `lax.scan` of `--steps` renders that cycles through
 `--pose-sets` batches of poses and keeps the frames in its carry, as an env step does. First it
-checks the Pallas frames against the JAX caster's on the device (seg agreement, depth error).
+checks the Pallas frames against the JAX caster's on the device (seg agreement, the depth check
+of tests/test_render_pallas.py, and the smallest ray error that explains every depth difference).
 
     python bench/render_only.py --num-envs 1024 8192                       # GPU
     python bench/render_only.py --num-envs 8192 --tiles 8x16 16x16 16x32 --warps 1 2 4
@@ -29,6 +30,7 @@ from mjx_reach import render_pallas, renderers
 from mjx_reach.env import CAMERAS, make_pose_sampler
 
 BALL_LOW, BALL_HIGH = (0.15, -0.25, 0.05), (0.4, 0.25, 0.35)
+ANGLES = (0.0, 1e-6, 1e-5, 1e-4, 1e-3)  # ray slacks (rad) tried by the check, smallest first
 
 
 def make_poses(m: mujoco.MjModel, num_envs: int, sets: int, seed: int = 0):
@@ -78,18 +80,27 @@ def time_renderer(fn, out_of, template, poses, steps: int, repeats: int):
 
 
 def check_pallas(m, size, template, pallas) -> list[str]:
-    """Pallas frames against the JAX caster's on this device, one line per renderer."""
-    ref = jax.device_get(jax.jit(renderers.make_batch_renderer(m, size, size, 1))(template))
+    """Pallas frames against the JAX caster's on this device, one line per renderer: seg
+    agreement, the depth check of the tests (`render_pallas.depth_agrees`: the depth of a ray
+    within RAY_SLACK), and the smallest ray slack that covers every same-geom pixel."""
+    caster = jax.jit(renderers.make_batch_renderer(m, size, size, len(template.qpos)))
+    ref = jax.device_get(caster(template))
+    slacks = {a: np.asarray(render_pallas.depth_slack(caster, template, a)) for a in ANGLES}
     lines = []
     for name, pr in pallas.items():
         got = jax.device_get(jax.jit(pr)(template))
         same = got.seg == ref.seg
         rel = np.abs(got.depth - ref.depth)[same] / ref.depth[same]
-        ok = np.mean(same) >= 0.999 and rel.max(initial=0) <= 1e-4
+        covers = [
+            a for a in ANGLES if np.all(render_pallas.depth_agrees(got, ref, slacks[a])[same])
+        ]
+        ok = np.mean(same) >= 0.999 and render_pallas.RAY_SLACK in covers
         lines.append(
-            f"check {name}: seg agrees on {np.mean(same):.5%} of pixels, depth max rel err "
-            f"{rel.max(initial=0):.2e}, rgb equal on "
-            f"{np.mean(np.all(got.rgb == ref.rgb, axis=-1)):.4%}, "
+            f"check {name}: seg agrees on {np.mean(same):.5%} of pixels; depth rel err <= "
+            f"{render_pallas.DEPTH_RTOL:g} on {np.mean(rel <= render_pallas.DEPTH_RTOL):.4%} of "
+            f"same-geom pixels (max {rel.max(initial=0):.2e}), every one a ray within "
+            f"{f'{covers[0]:g} rad' if covers else f'more than {ANGLES[-1]:g} rad'}; rgb equal "
+            f"on {np.mean(np.all(got.rgb == ref.rgb, axis=-1)):.4%}, "
             f"{len(np.unique(ref.seg)) - 1} geoms in view: {'OK' if ok else 'MISMATCH'}"
         )
     return lines

@@ -29,7 +29,10 @@ every hit pixel against it). At 64x64 and 16x16 tiles this leaves ~2.5 of the 14
 pixel of the front camera and ~2 of the wrist camera's (random poses).
 
 On a backend other than GPU, `pl.pallas_call(..., interpret=True)` runs the same kernel in
-Pallas's interpreter (slow: for tests).
+Pallas's interpreter (slow: for tests), and its frames equal the JAX caster's bit for bit. On a
+GPU, Triton and XLA compile the same float ops differently, and where a ray grazes a geom (a
+silhouette, a face seen edge-on) the depth's slope along the ray diverges, so there the two may
+differ by what a slightly different ray changes: `depth_agrees` is the check of that.
 """
 
 from __future__ import annotations
@@ -62,6 +65,41 @@ _SIGN = -(2**31)  # key_int32 = key_uint32 ^ 2**31 keeps the order under a signe
 _BIG = 1e9  # "the whole screen" in pixel units
 _MARGIN_PX = 0.05  # slack of a bounding rectangle, in pixels
 _TRITON_DEPRECATION = r"The Pallas Triton backend is deprecated"
+
+
+RAY_SLACK = 1e-4
+"""Ray direction error (rad) the depth check allows: 1/200 of a pixel's pitch at 32x32, far
+below what a wrong hit test or camera would show, and ~1000x float32's rounding of a direction."""
+DEPTH_RTOL = 1e-4  # relative depth tolerance of a well-conditioned pixel (a key keeps ~1.5e-5)
+
+
+def depth_slack(
+    render_fn: Callable[[mjx.Data], Frames], data: mjx.Data, angle: float = RAY_SLACK
+) -> jax.Array:
+    """How far `render_fn`'s depth moves when every camera turns by +-`angle` (rad) about its
+    own x and y axes: per pixel the largest change, (B, C, H, W) float32 for a batch `data`.
+
+    Near zero where the depth is well-conditioned; large at grazing hits, where float rounding
+    moves the depth most.
+    """
+    depth = render_fn(data).depth
+    slack = jnp.zeros_like(depth)
+    for i, j in ((1, 2), (0, 2)):  # about the camera's x, then y axis
+        for a in (angle, -angle):
+            turn = np.eye(3, dtype=np.float32)
+            turn[i, i] = turn[j, j] = math.cos(a)
+            turn[i, j], turn[j, i] = -math.sin(a), math.sin(a)
+            turned = data.replace(cam_xmat=data.cam_xmat @ turn)
+            slack = jnp.maximum(slack, jnp.abs(render_fn(turned).depth - depth))
+    return slack
+
+
+def depth_agrees(got: Frames, ref: Frames, slack: np.ndarray) -> np.ndarray:
+    """Per pixel, whether `got` hits the geom `ref` (the JAX caster's frames) hits, at `ref`'s
+    depth within `DEPTH_RTOL` plus `slack` (`depth_slack` of the JAX caster): the depth of a
+    ray within `RAY_SLACK` of the pixel's."""
+    error = np.abs(np.asarray(got.depth) - np.asarray(ref.depth))
+    return (got.seg == ref.seg) & (error <= DEPTH_RTOL * np.asarray(ref.depth) + slack)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -39,9 +39,13 @@ def states(make_states):
 
 
 @pytest.fixture(scope="module")
-def reference(mj_model, states) -> render.Frames:
-    fn = jax.jit(renderers.make_batch_renderer(mj_model, SIZE, SIZE, N_STATES, backend="jax"))
-    return jax.device_get(fn(states))
+def jax_caster(mj_model):
+    return jax.jit(renderers.make_batch_renderer(mj_model, SIZE, SIZE, N_STATES, backend="jax"))
+
+
+@pytest.fixture(scope="module")
+def reference(jax_caster, states) -> render.Frames:
+    return jax.device_get(jax_caster(states))
 
 
 @pytest.fixture(scope="module")
@@ -63,34 +67,52 @@ def frames(traced_pallas, states) -> render.Frames:
     return jax.device_get(fn(states))
 
 
-def _assert_agrees(got: render.Frames, ref: render.Frames) -> None:
+def _assert_agrees(got: render.Frames, ref: render.Frames, slack: np.ndarray) -> None:
     assert got.rgb.shape == ref.rgb.shape and got.rgb.dtype == np.uint8
     assert got.depth.dtype == np.float32 and got.seg.dtype == np.int32
     same = got.seg == ref.seg
     assert np.mean(same) >= 0.999, np.mean(same)
-    # Bitwise equal on the CPU (Pallas interpreter); on a GPU, Triton and XLA contract and order
-    # float ops differently: one H100 run gave a worst relative depth error of 3.8e-3, at a
-    # grazing-angle pixel, with 99.9991% of seg equal.
+    # Bitwise equal on the CPU (Pallas interpreter). On a GPU, Triton and XLA contract and order
+    # float ops differently, and where a ray grazes a geom that moves the depth: an H200 run had
+    # 0.134% of same-geom pixels beyond 1e-4 relative (an H100 run a worst 3.8e-3). So every
+    # same-geom pixel's depth must be the JAX caster's for a ray within RAY_SLACK of its own.
+    agrees = render_pallas.depth_agrees(got, ref, slack)
+    assert np.all(agrees[same]), np.flatnonzero(~agrees & same)[:10]
     rel = np.abs(got.depth[same] - ref.depth[same]) / np.abs(ref.depth[same])
-    assert np.mean(rel <= 1e-4) >= 0.999, np.mean(rel <= 1e-4)
     assert rel.max() <= 1e-2, rel.max()
     assert np.mean(np.all(got.rgb == ref.rgb, axis=-1)) >= 0.999
 
 
-def test_matches_jax_caster(frames, reference):
+@pytest.fixture(scope="module")
+def slack(jax_caster, states) -> np.ndarray:
+    return np.asarray(render_pallas.depth_slack(jax_caster, states))
+
+
+def test_matches_jax_caster(frames, reference, slack):
     assert frames.seg.shape == (N_STATES, 2, SIZE, SIZE)
-    _assert_agrees(frames, reference)
+    _assert_agrees(frames, reference, slack)
     assert len(np.unique(reference.seg)) >= 8  # the states show most of the arm
 
 
-def test_jits_once(traced_pallas, states, make_states, frames, mj_model):
+@pytest.mark.parametrize("error", [1e-3, -1e-3])
+def test_the_depth_check_sees_any_one_geom_off_by_a_tenth_of_a_percent(
+    frames, reference, slack, error
+):
+    for geom in np.unique(reference.seg[reference.seg >= 0]):
+        wrong = frames.seg == geom
+        off = frames.replace(depth=np.where(wrong, frames.depth * (1 + error), frames.depth))
+        with pytest.raises(AssertionError):
+            _assert_agrees(off, reference, slack)
+
+
+def test_jits_once(traced_pallas, states, make_states, frames, jax_caster):
     fn, counter = traced_pallas
     other = make_states(jax.random.key(1), N_STATES)
     again, new = jax.device_get(fn(states)), jax.device_get(fn(other))
     assert counter["traces"] == 1
     np.testing.assert_array_equal(again.seg, frames.seg)
-    ref = jax.jit(renderers.make_batch_renderer(mj_model, SIZE, SIZE, N_STATES))(other)
-    _assert_agrees(new, jax.device_get(ref))
+    ref = jax.device_get(jax_caster(other))
+    _assert_agrees(new, ref, np.asarray(render_pallas.depth_slack(jax_caster, other)))
 
 
 def test_culling_never_changes_a_key(mj_model, states, frames):
@@ -138,13 +160,12 @@ def test_all_primitive_types_and_padded_tiles():
     mujoco.mj_forward(m, d)
     width, height, cams = 56, 40, ("top", "side")
     data = jax.tree.map(lambda x: x[None], mjx.put_data(m, d))
-    ref = jax.device_get(
-        jax.jit(renderers.make_batch_renderer(m, width, height, 1, cameras=cams))(data)
-    )
+    caster = jax.jit(renderers.make_batch_renderer(m, width, height, 1, cameras=cams))
+    ref = jax.device_get(caster(data))
     pr = render_pallas.PallasRenderer(m, width, height, cams, tile=(16, 16))
     got = jax.device_get(jax.jit(pr)(data))
     assert got.seg.shape == (1, 2, height, width)
-    _assert_agrees(got, ref)
+    _assert_agrees(got, ref, np.asarray(render_pallas.depth_slack(caster, data)))
     # Every drawn geom (all but the scene's hidden group-3 and transparent ones) is in view.
     drawn = set(render.make_scene(m, width, height, cams).geom_ids)
     assert drawn == set(range(6))
