@@ -3,9 +3,9 @@
 The envs are split across devices; the learner's params are replicated. With the layout fixed on
 the jitted epoch's inputs and outputs (`train_state_shardings`), XLA's SPMD partitioner turns the
 single-device epoch into a data-parallel one; `training.py` only takes the batch's sharding
-(below), and the env takes `per_env_shard` for the one part XLA cannot split by itself. This
-module knows a `TrainState` only by its fields (`env`, `buffer`, `demo_buffer`), so it sits below
-`training.py` and `env.py`:
+(below), and the batched env (`vec_env.py`) takes `per_env_shard` for the one part XLA cannot
+split by itself. This module knows a `TrainState` only by its fields (`env`, `buffer`,
+`demo_buffer`), so it sits below `training.py` and `vec_env.py`:
 
 - env states (every leaf `(E, ...)`, per-env reset keys included) are split along axis 0, so each
   device steps `E / num_devices` envs;
