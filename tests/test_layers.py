@@ -71,3 +71,14 @@ def test_low_rooms_stay_below_training():
     assert "mjx_reach.render_pallas" not in GRAPH["mjx_reach.render"]
     assert GRAPH["mjx_reach.randomize"] == {"mjx_reach.render"}  # below the env, beside the casters
     assert GRAPH["mjx_reach.render_hits"] == set()  # the hit tests: the casters' shared floor
+
+
+def test_train_py_is_a_shell_over_the_clis_rooms():
+    """train.py imports the command line's rooms and the host loop's tools, nothing deeper; no
+    library module imports those rooms but each other."""
+    shell_rooms = {f"mjx_reach.{m}" for m in ("cli", "launch", "commands")}
+    tools = {f"mjx_reach.{m}" for m in ("checkpoint", "logs", "compilation")}
+    assert imports(ROOT / "train.py") - {"mjx_reach"} <= shell_rooms | tools
+    for name, targets in GRAPH.items():
+        if name not in shell_rooms:
+            assert not targets & shell_rooms, name
