@@ -102,7 +102,7 @@ def run(ready: launch.Launch, args: cli.TrainArgs, devices: int) -> None:
             seconds = time.perf_counter() - tick - (compiled - compiled_before).seconds
             learning_s += seconds
             epoch += 1
-            launch.check_finite(per_seed, epoch, saver.latest_step())
+            launch.check_finite(per_seed, epoch, saver)
             metrics = logs.seed_summary(per_seed)
             # Throughput of all seeds together.
             steps = cfg.steps_per_epoch * cfg.num_envs * cfg.seeds

@@ -131,18 +131,17 @@ def open_run(
     return Launch(trainer, logdir, ckpt_dir, layout, epoch, saved, removed)
 
 
-def check_finite(metrics: dict[str, np.ndarray], epoch: int, last_saved: int | None) -> None:
+def check_finite(
+    metrics: dict[str, np.ndarray], epoch: int, saver: checkpoint.CheckpointSaver
+) -> None:
     """FloatingPointError on any metric not finite in any seed (`metrics`: (seeds,) arrays),
-    naming the last good checkpoint (`last_saved`, None if none was saved)."""
+    naming the last good checkpoint of `saver`'s."""
     bad = sorted(k for k, v in metrics.items() if not np.all(np.isfinite(v)))
     if bad:
         seeds = sorted({int(k) for n in bad for k in np.flatnonzero(~np.isfinite(metrics[n]))})
         which = f" (seed index {', '.join(map(str, seeds))})" if len(metrics[bad[0]]) > 1 else ""
-        where = (
-            f"the last good checkpoint is epoch {last_saved}"
-            if last_saved
-            else "no checkpoint was saved"
-        )
+        last = saver.latest_step()
+        where = f"the last good checkpoint is epoch {last}" if last else "no checkpoint was saved"
         raise FloatingPointError(
             f"training diverged in epoch {epoch}: {', '.join(bad)} not finite{which}; {where}. "
             "Try --preset paper, a smaller --batch-size or another --seed."
