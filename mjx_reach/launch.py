@@ -58,6 +58,11 @@ class Launch:
     """Its `checkpoint.checkpoint_dir`."""
     layout: Any
     """The state's shardings (a `TrainState` of them, with the seed axis)."""
+    shapes: Any
+    """The state's shapes and dtypes (`jax.eval_shape` of `init_seeds`)."""
+    init_seeds: Callable[[jax.Array], training.TrainState]
+    """`trainer.init_seeds`, the object `shapes` was traced from: jax reuses that trace when it
+    compiles the same function object (a fresh bound method would trace the whole init again)."""
     epoch: Epoch
     saved: dict[str, Any] | None
     """A resumed run's saved config (`checkpoint.load_config`); None for a new run."""
@@ -66,13 +71,15 @@ class Launch:
 
     def init(self) -> training.TrainState:
         """A new run's state (demos recorded), in its layout."""
-        init = jax.jit(self.trainer.init_seeds, out_shardings=self.layout)
+        init = jax.jit(self.init_seeds, out_shardings=self.layout)
         return jax.block_until_ready(init(training.seed_keys(self.trainer.config)))
 
     def restore(self) -> tuple[training.TrainState, int]:
         """A resumed run's latest checkpoint, read straight into this run's layout (whatever
         device count saved it), and its epoch."""
-        return runs.restore_run(self.checkpoints, self.trainer, self.saved, shardings=self.layout)
+        return runs.restore_run(
+            self.checkpoints, self.trainer, self.saved, shardings=self.layout, shapes=self.shapes
+        )
 
     def config_json(self) -> dict[str, Any]:
         """The run's configs as saved beside every checkpoint and as `config.json`."""
@@ -118,7 +125,8 @@ def open_run(
         sharding.check_batch_divisible(trainer.sac_config.batch_size, mesh.size)
     else:
         trainer = runs.keep_detector_copy(fresh, logdir)
-    shapes = jax.eval_shape(trainer.init_seeds, training.seed_keys(trainer.config))
+    init_seeds = trainer.init_seeds
+    shapes = jax.eval_shape(init_seeds, training.seed_keys(trainer.config))
     layout = sharding.train_state_shardings(shapes, mesh, trainer.config.num_envs, seed_axis=True)
     # Each gradient step's batch split over the devices too (gradients all-reduced).
     split = sharding.batch_sharding(mesh) if mesh.size > 1 else None
@@ -128,7 +136,7 @@ def open_run(
         out_shardings=(layout, sharding.replicated(mesh)),
         donate_argnums=0,
     )
-    return Launch(trainer, logdir, ckpt_dir, layout, epoch, saved, removed)
+    return Launch(trainer, logdir, ckpt_dir, layout, shapes, init_seeds, epoch, saved, removed)
 
 
 def check_finite(

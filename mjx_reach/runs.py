@@ -128,6 +128,7 @@ def restore_run(
     config: dict[str, Any],
     step: int | None = None,
     shardings: Any = None,
+    shapes: Any = None,
 ) -> tuple[training.TrainState, int]:
     """Checkpoint `step` (default the latest) of a run, with its seed axis (`init_seeds`).
 
@@ -138,6 +139,8 @@ def restore_run(
             says whether the state has the seed axis.
         shardings: the layout to read into (`sharding.train_state_shardings(..., seed_axis=True)`);
             None for the default device.
+        shapes: `jax.eval_shape(trainer.init_seeds, ...)` where the caller has it (else traced
+            here).
 
     Returns:
         `(state, step)`.
@@ -150,9 +153,9 @@ def restore_run(
         state, _, step = checkpoint.restore(directory, abstract, step)
         state = jax.tree.map(lambda x: x[None], state)
         return (state if shardings is None else jax.device_put(state, shardings)), step
-    abstract = checkpoint.abstract_state(
-        jax.eval_shape(trainer.init_seeds, training.seed_keys(trainer.config))
-    )
+    if shapes is None:
+        shapes = jax.eval_shape(trainer.init_seeds, training.seed_keys(trainer.config))
+    abstract = checkpoint.abstract_state(shapes)
     if shardings is not None:
         abstract = sharding.with_shardings(abstract, shardings)
     state, _, step = checkpoint.restore(directory, abstract, step)
