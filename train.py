@@ -49,16 +49,23 @@ from mjx_reach.randomize import Part, Preset
 class TrainArgs:
     """Train SAC on the reach task (defaults: a run that shows learning on a 2-core CPU)."""
 
-    pipeline: Literal["state", "image", "curl", "boxes", "pixel"] = "state"
+    pipeline: Literal["state", "image", "image-aug", "curl", "boxes", "boxes-offset", "pixel"] = (
+        "state"
+    )
     """Observation route: `state` = joint angles + privileged tip and ball positions; `image` =
     joint angles + both cameras through a conv net trained by the critic (paper's 3rd pipeline);
     `curl` = the same with CURL's contrastive loss and random crops (4th pipeline); `boxes` =
     joint angles + 5 head-ball box distances of a detector run every 5 steps (1st); `pixel` =
-    joint angles + the ball's pixel (x, y) found at episode start (2nd). The last two need
-    --detector."""
+    joint angles + the ball's pixel (x, y) found at episode start (2nd). Not the paper's:
+    `image-aug` = `image` on randomly shifted frames (DrQ), `boxes-offset` = `boxes` with the
+    signed head-to-ball offset (dx, dy) for the distance. The detector pipelines need
+    --detector (or --true-boxes)."""
     detector: Path | None = None
-    """Trained detector of the boxes and pixel pipelines: the --out DIR of
+    """Trained detector of the boxes, boxes-offset and pixel pipelines: the --out DIR of
     `python -m mjx_reach.detector train`."""
+    true_boxes: bool = False
+    """Detector pipelines: read the true boxes (the front camera's segmentation) instead of a
+    detector's, to tell what the detector costs (a diagnostic; no --detector needed)."""
     reward: Literal["continuous", "sparse"] = "continuous"
     """continuous: exp(-d) + 100 within the ball radius; sparse: 1 within it, else 0."""
     num_envs: int = 16
@@ -75,8 +82,9 @@ class TrainArgs:
     demo_mode: Literal["prefill", "separate"] = "prefill"
     """prefill: demos in the replay buffer (paper); separate: own buffer, a fixed share of every
     batch (RLPD)."""
-    demo_fraction: float = 0.25
-    """Share of every batch from the demo buffer with --demo-mode separate."""
+    demo_fraction: float | None = None
+    """Share of every batch from the demo buffer with --demo-mode separate; default 0.25, 0.5
+    with --reward sparse (its measured recipe)."""
     seed: int = 0
     """PRNG seed: the same seed on the same device gives the same run."""
     seeds: int = 1
@@ -87,7 +95,9 @@ class TrainArgs:
     batch_size: int | None = None
     """Override the preset's batch size."""
     updates_per_step: int | None = None
-    """Override the preset's gradient updates per env step."""
+    """Gradient updates per env step; default the preset's (4 on a CPU, 16 on a GPU), except on
+    a GPU for the pipelines that store no frames (state, boxes, boxes-offset, pixel): 64, or 32
+    with --reward sparse (their measured recipes, docs/RESULTS.md)."""
     init_alpha: float | None = None
     """Initial temperature alpha; default the preset's 0.2, except 0.01 for --reward sparse: its
     reward of 1 per success is 100x smaller than the continuous bonus, and at 0.2 the entropy
@@ -96,10 +106,11 @@ class TrainArgs:
     """The temperature's entropy target; default -|A| = -6, except -18 with --bc-weight: cloning
     holds the entropy under -6, and against that target alpha climbs until the run collapses
     (docs/RESULTS.md)."""
-    bc_weight: float = 0.0
+    bc_weight: float | None = None
     """Behaviour cloning of the demo share of every batch (TD3+BC's scale-free weight; needs
-    --demo-mode separate); 0: off. The pixel recipe uses 10 (with the entropy target it implies,
-    see --target-entropy)."""
+    --demo-mode separate); 0: off. Default off, except 10 for the pixel pipeline with
+    --demo-mode separate (its measured recipe, with the entropy target it implies, see
+    --target-entropy)."""
     backup_entropy: bool | None = None
     """Entropy bonus in the critic target; default on, except off for --reward sparse (a sparse
     reward with termination on success cannot outweigh the bonus the agent loses by ending)."""
@@ -214,6 +225,7 @@ def build_configs(args: TrainArgs) -> tuple[training.TrainConfig, EnvConfig, sac
         args.pipeline,
         args.reward,
         args.preset,
+        separate_demos=args.demos > 0 and args.demo_mode == "separate",
         **sizes,
         init_alpha=args.init_alpha,
         target_entropy=args.target_entropy,
@@ -227,9 +239,10 @@ def build_configs(args: TrainArgs) -> tuple[training.TrainConfig, EnvConfig, sac
         steps_per_epoch=args.steps_per_epoch,
         demos=args.demos,
         demo_mode=args.demo_mode,
-        demo_fraction=args.demo_fraction,
+        demo_fraction=runs.demo_fraction(args.reward, args.demo_fraction),
         seed=args.seed,
         seeds=args.seeds,
+        true_boxes=args.true_boxes,
         # Absolute, so `train.py eval` finds it from any working directory.
         detector=None if args.detector is None else str(args.detector.absolute()),
     )

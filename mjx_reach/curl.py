@@ -27,11 +27,15 @@ frame size (DrQ's +-4 px shift; 64 -> 64): the encoder sees whole frames when ac
 exactly the centre crop of the padded frame, and the ball can be anywhere in the frame. Setting
 `pad=0, crop_size=56` gives CURL's crop from a larger render instead (64 -> 56); the encoder then
 centre-crops whole frames to 56 when acting (`networks.ConvEncoder.crop_size`).
+
+The same shift without the contrastive loss (`shift_update`, DrQ's augmentation alone) trains
+the `image-aug` pipeline.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, Literal
 
 import jax
@@ -184,16 +188,41 @@ def center_crop(images: jax.Array, size: int | None, pad: int) -> jax.Array:
     return padded[..., top : top + size, left : left + size, :]
 
 
+def crop_views(
+    key: jax.Array, next_key: jax.Array, batch: sac.Batch, size: int | None, pad: int
+) -> dict[str, Any]:
+    """`batch` with a random crop (`random_crop`) of every frame of `obs` (from `key`) and of
+    `next_obs` (from `next_key`), independent of each other; everything else as it was."""
+    obs = {**batch["obs"], "pixels": random_crop(key, batch["obs"]["pixels"], size, pad)}
+    next_pixels = random_crop(next_key, batch["next_obs"]["pixels"], size, pad)
+    next_obs = {**batch["next_obs"], "pixels": next_pixels}
+    return {**batch, "obs": obs, "next_obs": next_obs}
+
+
 def augment(key: jax.Array, batch: sac.Batch, cfg: CurlConfig) -> tuple[dict[str, Any], jax.Array]:
     """Three independent crops: the query view of `obs` and of `next_obs` (for SAC and InfoNCE)
     and the key view of `obs`. Returns the cropped batch and the key view `(B, 2, S, S, 3)`."""
     k_query, k_next, k_key = jax.random.split(key, 3)
-    pixels = batch["obs"]["pixels"]
-    obs = {**batch["obs"], "pixels": random_crop(k_query, pixels, cfg.crop_size, cfg.pad)}
-    next_pixels = random_crop(k_next, batch["next_obs"]["pixels"], cfg.crop_size, cfg.pad)
-    next_obs = {**batch["next_obs"], "pixels": next_pixels}
-    positive = random_crop(k_key, pixels, cfg.crop_size, cfg.pad)
-    return {**batch, "obs": obs, "next_obs": next_obs}, positive
+    positive = random_crop(k_key, batch["obs"]["pixels"], cfg.crop_size, cfg.pad)
+    return crop_views(k_query, k_next, batch, cfg.crop_size, cfg.pad), positive
+
+
+def shift_step(
+    agent: sac.SACState, batch: sac.Batch, key: jax.Array, pad: int
+) -> tuple[sac.SACState, Metrics]:
+    """DrQ's augmentation without CURL's loss: one SAC step on `batch` (B, ...) whose `obs` and
+    `next_obs` frames are each padded by `pad` and cropped back at a random offset."""
+    crop_key, sac_key = jax.random.split(key)
+    batch = crop_views(*jax.random.split(crop_key), batch, None, pad)
+    return sac.gradient_step(agent, batch, sac_key)
+
+
+def shift_update(
+    agent: sac.SACState, batch: sac.Batch, key: jax.Array, pad: int
+) -> tuple[sac.SACState, Metrics]:
+    """`sac.update` of `shift_step`s over a (G, B, ...) batch: the crops are cut inside the scan,
+    one step's views at a time (the `image-aug` pipeline)."""
+    return sac.update(agent, batch, key, step=functools.partial(shift_step, pad=pad))
 
 
 # ---- InfoNCE and the momentum encoder -----------------------------------------------------------

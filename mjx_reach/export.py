@@ -77,6 +77,11 @@ def export_run(
         The path written and the checkpoint step it holds.
     """
     check_out(out, overwrite)
+    if trainer.config.true_boxes:
+        raise ValueError(
+            "this run read the true boxes of the simulator's segmentation (--true-boxes), which "
+            "a real arm does not have: export a run of a trained detector"
+        )
     # Shapes only: every renderer draws the same frames, and the JAX one runs anywhere.
     shapes_of = dataclasses.replace(
         trainer, env_config=dataclasses.replace(trainer.env_config, render_backend="jax")
@@ -116,7 +121,7 @@ def policy_arrays(
         agent: the SAC state; its `actor` module and `actor_params` are what is exported.
         pipeline: the run's pipeline (observation keys, detector mode).
         env_config: the run's env (frame size, control period).
-        trained_detector: the frozen detector of the `boxes` and `pixel` pipelines.
+        trained_detector: the frozen detector of the detector pipelines.
         run_config: the run's saved config dict, kept for the record.
     """
     params = jax.device_get(agent.actor_params)

@@ -14,6 +14,11 @@ enters the reward; their actors read a stop-gradient copy of the critic's encode
 episode start, concatenated with the joint angles into an MLP's input (11 or 8 values). The pixel
 pipeline's demos sweep the ball's camera ray (`expert.ExpertConfig.aim`): its observation holds
 the ray, not the depth.
+
+Two are not the paper's, each one well-known change to one of its pipelines (docs/RESULTS.md):
+`boxes-offset` is `boxes` with the signed head-to-ball offset (dx, dy) in place of the bare
+distance (16 values), and `image-aug` is `image` trained on randomly shifted frames (DrQ's
+augmentation: pad by 4 px, crop back; `curl.random_crop`), acting on the whole frames.
 """
 
 from __future__ import annotations
@@ -48,6 +53,10 @@ class Pipeline:
     demo_aim: str = "ball"
     """Where the demonstrator aims (`expert.ExpertConfig.aim`): `ray` for the pixel pipeline,
     whose observation fixes the ball's camera ray but not its depth along it."""
+    shift: int = 0
+    """DrQ's random shift (Kostrikov, Yarats, Fergus 2020): every replay batch's frames (obs
+    and next obs, each its own offset) are edge-padded by `shift` px and cropped back to their
+    size (`curl.shift_update`); acting reads the whole frames, the crops' centre view. 0: none."""
 
 
 def make_image_encoder() -> networks.PixelStateEncoder:
@@ -65,11 +74,11 @@ def make_image_encoder() -> networks.PixelStateEncoder:
     )
 
 
-def detector_pipeline(mode: str, key: str, demo_aim: str = "ball") -> Pipeline:
+def detector_pipeline(name: str, mode: str, key: str, demo_aim: str = "ball") -> Pipeline:
     """A detector pipeline: the joint angles and the detector's `key` entry, concatenated."""
     keys = ("joints", key)
     return Pipeline(
-        name=mode,
+        name=name,
         obs_keys=keys,
         render=True,
         make_encoder=lambda: networks.ConcatEncoder(keys=keys),
@@ -92,6 +101,14 @@ PIPELINES: dict[str, Pipeline] = {
         make_encoder=make_image_encoder,
         share_encoder=True,
     ),
+    "image-aug": Pipeline(
+        name="image-aug",
+        obs_keys=("joints", "pixels"),
+        render=True,
+        make_encoder=make_image_encoder,
+        share_encoder=True,
+        shift=4,  # DrQ's +-4 px, CurlConfig's default pad
+    ),
     "curl": Pipeline(
         name="curl",
         obs_keys=("joints", "pixels"),
@@ -100,8 +117,9 @@ PIPELINES: dict[str, Pipeline] = {
         share_encoder=True,
         contrastive=True,
     ),
-    "boxes": detector_pipeline("boxes", "boxes"),
-    "pixel": detector_pipeline("pixel", "ball_px", demo_aim="ray"),
+    "boxes": detector_pipeline("boxes", "boxes", "boxes"),
+    "boxes-offset": detector_pipeline("boxes-offset", "offset", "offsets"),
+    "pixel": detector_pipeline("pixel", "pixel", "ball_px", demo_aim="ray"),
 }
 
 

@@ -17,7 +17,8 @@ leaves its range within one control period. The detector pipelines run the SSD-l
 `detector.SSDLite` on the front frame and keep the memory of `detector_obs.DetectorObsEnv`:
 `boxes` measures the head-ball box distance on steps 0, 5, 10, ... of the episode into a 5-deep
 FIFO (filled with the first reading, zeros if that first detection misses, nothing pushed on a
-miss); `pixel` holds the ball's box centre found on the episode's first frame. Only the best box
+miss); `boxes-offset` keeps the same FIFO of the signed head-to-ball offset (dx, dy); `pixel`
+holds the ball's box centre found on the episode's first frame. Only the best box
 of each class is needed: greedy NMS never drops the best-scoring box, so it is the argmax of the
 class probability.
 
@@ -57,9 +58,10 @@ class Policy:
 
     Attributes:
         meta: the file's description (pipeline, observation layout, action scaling, cameras).
-        pipeline: `state`, `image`, `curl`, `boxes` or `pixel`.
+        pipeline: `state`, `image`, `image-aug`, `curl`, `boxes`, `boxes-offset` or `pixel`.
         step: control steps taken in this episode (the detector pipelines' clock).
-        memory: the detector pipelines' observation entry (`boxes` (5,) or `ball_px` (2,)).
+        memory: the detector pipelines' observation entry (`boxes` (5,), `offsets` (10,) or
+            `ball_px` (2,)).
     """
 
     def __init__(self, meta: dict[str, Any], arrays: dict[str, np.ndarray]):
@@ -82,7 +84,8 @@ class Policy:
         """Start a new episode: the detector pipelines forget their readings."""
         self.step = 0
         if self._detector is not None:
-            size = self._detector["history"] if self._detector["mode"] == "boxes" else 2
+            mode, history = self._detector["mode"], self._detector["history"]
+            size = {"boxes": history, "offset": 2 * history, "pixel": 2}[mode]
             self.memory = np.zeros(size, np.float32)
 
     def act(
@@ -187,11 +190,12 @@ class Policy:
             return
         found, centres = self.detect(front)
         if found.all():
-            distance = np.float32(np.linalg.norm(centres[0] - centres[1]))
+            offset = (centres[1] - centres[0]).astype(np.float32)  # head to ball
+            reading = offset if det["mode"] == "offset" else np.linalg.norm(offset, keepdims=True)
             if first:
-                self.memory = np.full_like(self.memory, distance)
+                self.memory = np.tile(reading, det["history"]).astype(np.float32)
             else:
-                self.memory = np.append(self.memory[1:], distance).astype(np.float32)
+                self.memory = np.append(self.memory[reading.size :], reading).astype(np.float32)
 
     def detect(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The detector on one frame (H, W, 3) uint8: found (2,) bool and the best box centres

@@ -2,8 +2,10 @@
 configs, and its saved format (the configs as JSON beside every checkpoint, and the copy of its
 detector).
 
-`sac_config` gives the SAC settings a run of a pipeline and reward should use: the preset, then
-the defaults measured for that case (docs/RESULTS.md), then whatever is asked explicitly. The
+`sac_config` (and `demo_fraction`) give the settings a run of a pipeline and reward should use:
+the preset, then the defaults measured for that case (docs/RESULTS.md), then whatever is asked
+explicitly. They are resolved once, when the run starts, and saved with it, so a default that
+changes later never changes what a saved run was. The
 rules that are not defaults but requirements (cloning needs demos in their own buffer) are
 enforced by `training.Trainer` itself, however it is built.
 """
@@ -31,6 +33,14 @@ ONE_AGENT_VERSIONS = (2,)
 PIXEL_BUFFER_SIZE = 100_000  # default replay capacity of the pipelines that store frames
 SPARSE_INIT_ALPHA = 0.01  # default initial temperature with a sparse reward
 BC_TARGET_ENTROPY = -18.0  # default entropy target with behaviour cloning: -3 per action dimension
+GPU_UPDATES_PER_STEP = {"continuous": 64, "sparse": 32}
+"""Default gradient updates per env step, by reward, of the pipelines that store no frames
+(`state`, `boxes`, `boxes-offset`, `pixel`) with the default preset on a GPU: the recipes of
+docs/RESULTS.md (state 99.9% and pixel 98.7% at 3,000 episodes with 64; sparse state with 32).
+The CPU preset keeps its 4 (64 would make `python train.py` learn ~16x slower), and the frame
+pipelines the preset's 16."""
+SPARSE_DEMO_FRACTION = 0.5  # default demo share of every batch with a sparse reward
+PIXEL_BC_WEIGHT = 10.0  # default behaviour cloning of the pixel pipeline's demos (separate buffer)
 RUN_DETECTOR = "detector"
 """Where a boxes or pixel run keeps the copy of its frozen detector, inside its run directory: the
 run is then evaluated with the detector it was trained with, wherever the original goes."""
@@ -47,6 +57,7 @@ def sac_config(
     pipeline: str,
     reward: str,
     preset: Literal["default", "paper"] = "default",
+    separate_demos: bool = False,
     **overrides: Any,
 ) -> sac.SACConfig:
     """The SAC settings of a run of `pipeline` with `reward`.
@@ -57,27 +68,46 @@ def sac_config(
     - a sparse reward: `init_alpha` 0.01 and no entropy backup (its reward of 1 per success is
       100x smaller than the continuous bonus; at 0.2 the entropy term outweighs it for the whole
       run, and the bonus lost by ending an episode outweighs the reward);
+    - the `pixel` pipeline with `separate_demos`: `bc_weight` 10 (cloning its ray-sweeping
+      demonstrator took it from 51.6% to 98.7% at 3,000 episodes);
     - `bc_weight` > 0: `target_entropy` -18 (cloning holds the entropy under SAC's usual -6, and
       against that target alpha climbs until the run collapses);
     - a pipeline that stores frames: `buffer_size` at most 1e5 (a 64x64 two-camera frame is
-      24.6 kB: 2.5 GB).
+      24.6 kB: 2.5 GB);
+    - the default preset on a GPU, a pipeline that stores no frames: `updates_per_step` of
+      `GPU_UPDATES_PER_STEP`.
 
     Args:
         pipeline, reward: as `TrainConfig.pipeline` and `EnvConfig.reward`.
         preset: "default" or "paper".
+        separate_demos: the run has demos in their own buffer (`TrainConfig.demo_mode`
+            "separate"), which cloning needs.
         **overrides: `SACConfig` fields.
     """
     base = sac.SACConfig.paper() if preset == "paper" else default_sac_config()
     given = {k: v for k, v in overrides.items() if v is not None}
+    frames = "pixels" in get_pipeline(pipeline).obs_keys
     defaults: dict[str, Any] = {}
     if reward == "sparse":
         defaults.update(init_alpha=SPARSE_INIT_ALPHA, backup_entropy=False)
-    if given.get("bc_weight"):
+    if pipeline == "pixel" and separate_demos:
+        defaults["bc_weight"] = PIXEL_BC_WEIGHT
+    if given.get("bc_weight", defaults.get("bc_weight")):
         defaults["target_entropy"] = BC_TARGET_ENTROPY
-    if "pixels" in get_pipeline(pipeline).obs_keys:
-        # The detector pipelines render too, but store 8 or 11 floats a step: the preset's.
+    if frames:
+        # The detector pipelines render too, but store 8 to 16 floats a step: the preset's.
         defaults["buffer_size"] = min(base.buffer_size, PIXEL_BUFFER_SIZE)
+    elif preset == "default" and jax.default_backend() == "gpu":
+        defaults["updates_per_step"] = GPU_UPDATES_PER_STEP[reward]
     return dataclasses.replace(base, **{**defaults, **given})
+
+
+def demo_fraction(reward: str, given: float | None = None) -> float:
+    """The demo share of every batch (`TrainConfig.demo_fraction`): `given`, else 0.5 with a
+    sparse reward (its recipe: 96.8% at 5,000 episodes on a CPU), else `TrainConfig`'s 0.25."""
+    if given is not None:
+        return given
+    return SPARSE_DEMO_FRACTION if reward == "sparse" else training.TrainConfig.demo_fraction
 
 
 def resolve_backend(name: str) -> str:
@@ -160,9 +190,9 @@ def restore_run(
 
 
 def load_detector(config: training.TrainConfig, base: Path = Path()) -> Detector | None:
-    """The frozen detector of the boxes and pixel pipelines, from `base / config.detector`
-    (CheckpointError if unusable)."""
-    if get_pipeline(config.pipeline).detector_mode is None:
+    """The frozen detector of the detector pipelines, from `base / config.detector`
+    (CheckpointError if unusable); None for the others and for a `true_boxes` run."""
+    if get_pipeline(config.pipeline).detector_mode is None or config.true_boxes:
         return None
     return load_saved_detector(base / config.detector)
 

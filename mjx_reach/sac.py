@@ -379,16 +379,23 @@ def gradient_step(state: SACState, batch: Batch, key: jax.Array) -> tuple[SACSta
     return state.replace(target_critic_params=target, step=state.step + 1), metrics
 
 
-def update(state: SACState, batch: Batch, key: jax.Array) -> tuple[SACState, Metrics]:
+def update(
+    state: SACState,
+    batch: Batch,
+    key: jax.Array,
+    step: Callable[[SACState, Batch, jax.Array], tuple[SACState, Metrics]] = gradient_step,
+) -> tuple[SACState, Metrics]:
     """G gradient steps, one per slice of the leading axis of `batch` (G, B, ...), by `lax.scan`.
 
-    Returns the new state and the metrics averaged over the G steps.
+    `step` is one gradient step on a (B, ...) batch: `gradient_step`, or one that augments the
+    batch first (`curl.shift_step`). Returns the new state and the metrics averaged over the G
+    steps.
     """
     num_steps = jax.tree.leaves(batch)[0].shape[0]
     keys = jax.random.split(key, num_steps)
 
     def body(carry: SACState, xs: tuple[Batch, jax.Array]) -> tuple[SACState, Metrics]:
-        return gradient_step(carry, *xs)
+        return step(carry, *xs)
 
     state, metrics = jax.lax.scan(body, state, (batch, keys))
     return state, jax.tree.map(jnp.mean, metrics)

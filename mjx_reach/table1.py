@@ -44,36 +44,45 @@ TARGET = 0.95  # "episodes to 95%"
 
 @dataclasses.dataclass(frozen=True)
 class Row:
-    """A row of the paper's table: how our `train.py` runs it, and the paper's figures."""
+    """A row of the table: the pipeline flags of our `train.py` run, and the paper's figures."""
 
     name: str
     label: str
     flags: tuple[str, ...]
     paper: tuple[float, float, float] | None
-    """No imitation, at 10k / 20k / 30k episodes (%); None where the paper has no figure."""
+    """No imitation, at 10k / 20k / 30k episodes (%); None where the paper has no figure. A row
+    that is not the paper's carries the figures of the paper's row it changes."""
     paper_demos: tuple[float, float, float] | None
     """The same with imitation."""
     detector: bool = False
-    demo_flags: tuple[str, ...] = ()
-    """The cell with demos: flags beside `--demos N --demo-mode separate` (its measured recipe)."""
 
 
-# The recipes measured in docs/RESULTS.md: 64 updates per env step for the low-dimensional
-# observations, half of every batch from the demos with the sparse reward, cloning for `pixel`.
-ROWS = (
-    Row("state-sparse", "ball coordinates, sparse reward",
-        ("--reward", "sparse", "--updates-per-step", "32"), (3.5, 5.2, 6.6), None,
-        demo_flags=("--demo-fraction", "0.5")),
-    Row("state", "ball coordinates, continuous reward", ("--updates-per-step", "64"),
-        (98.2, 99.9, 99.9), None),
-    Row("boxes", "distance between two boxes", ("--pipeline", "boxes", "--updates-per-step", "64"),
+# Only what each row is, not how it trains: every recipe (updates per env step, the demos'
+# share, cloning) is train.py's default for that pipeline and reward (`runs.sac_config`).
+PAPER_ROWS = (
+    Row("state-sparse", "ball coordinates, sparse reward", ("--reward", "sparse"),
+        (3.5, 5.2, 6.6), None),
+    Row("state", "ball coordinates, continuous reward", (), (98.2, 99.9, 99.9), None),
+    Row("boxes", "distance between two boxes", ("--pipeline", "boxes"),
         (31.3, 42.7, 55.4), None, detector=True),
-    Row("pixel", "only the ball's box coordinates",
-        ("--pipeline", "pixel", "--updates-per-step", "64"), (45.2, 78.1, 82.0),
-        (73.1, 82.2, 85.2), detector=True, demo_flags=("--bc-weight", "10")),
+    Row("pixel", "only the ball's box coordinates", ("--pipeline", "pixel"),
+        (45.2, 78.1, 82.0), (73.1, 82.2, 85.2), detector=True),
     Row("image", "raw image", ("--pipeline", "image"), (6.1, 7.1, 6.4), (70.6, 79.9, 81.3)),
     Row("curl", "raw image + CURL", ("--pipeline", "curl"), (1.4, 0.7, 2.1), (91.2, 97.6, 98.3)),
 )  # fmt: skip
+EXTRA_ROWS = (
+    Row("boxes-offset", "not the paper's: signed head-to-ball box offset",
+        ("--pipeline", "boxes-offset"), (31.3, 42.7, 55.4), None, detector=True),
+    Row("boxes-truth", "diagnostic: box distance from the true boxes",
+        ("--pipeline", "boxes", "--true-boxes"), (31.3, 42.7, 55.4), None),
+    Row("boxes-offset-truth", "diagnostic: box offset from the true boxes",
+        ("--pipeline", "boxes-offset", "--true-boxes"), (31.3, 42.7, 55.4), None),
+    Row("image-aug", "not the paper's: raw image, randomly shifted (DrQ)",
+        ("--pipeline", "image-aug"), (6.1, 7.1, 6.4), (70.6, 79.9, 81.3)),
+)  # fmt: skip
+"""Rows that are not the paper's (how each departs from it: docs/RESULTS.md), compared with the
+paper's figures of the row each changes."""
+ROWS = PAPER_ROWS + EXTRA_ROWS
 DEMO_FLAGS = ("--demo-mode", "separate")
 """With demonstrations: their own buffer, a fixed share of every batch (docs/RESULTS.md)."""
 CELLS = tuple(f"{row.name}{suffix}" for row in ROWS for suffix in ("", "+demos"))
@@ -84,8 +93,9 @@ class Table1Args:
     """Run the paper's Table 1 (every pipeline x imitation, N seeds) and write it as Markdown."""
 
     cells: tuple[str, ...] = CELLS
-    """Cells to run (default all 12): a row name (state-sparse, state, boxes, pixel, image, curl),
-    with `+demos` for its imitation cell."""
+    """Cells to run (default all 20): a row name (the paper's state-sparse, state, boxes, pixel,
+    image, curl; then boxes-offset, boxes-truth, boxes-offset-truth, image-aug), with `+demos`
+    for its imitation cell."""
     seeds: int = 3
     """Independent agents per cell (vmapped in one program)."""
     episodes: int = 3_000
@@ -133,7 +143,7 @@ def cell_command(cell: str, args: Table1Args, detector: Path | None) -> list[str
         "--seeds", str(args.seeds),
     ]  # fmt: skip
     if cell.endswith("+demos"):
-        command += ["--demos", str(args.demos), *DEMO_FLAGS, *row.demo_flags]
+        command += ["--demos", str(args.demos), *DEMO_FLAGS]
     if row.detector:
         command += ["--detector", str(detector)]
     return command + shlex.split(args.train_flags)
@@ -331,10 +341,11 @@ def _plot(args: Table1Args, results: dict) -> None:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    figure = Figure(figsize=(12.0, 6.5), dpi=110)
+    panels = -(-len(ROWS) // 2)  # per line of the figure's two
+    figure = Figure(figsize=(4.0 * panels, 6.5), dpi=110)
     FigureCanvasAgg(figure)
     for i, row in enumerate(ROWS):
-        axes = figure.add_subplot(2, 3, i + 1)
+        axes = figure.add_subplot(2, panels, i + 1)
         for suffix, colour in (("", "tab:blue"), ("+demos", "tab:orange")):
             cell = row.name + suffix
             if cell not in results:

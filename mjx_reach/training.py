@@ -68,6 +68,10 @@ class TrainConfig:
     seeds: int = 1
     """Independent agents trained together in one program, over a leading axis of the state
     (`Trainer.seeds_batched` says how): agent k is the one-seed run with seed `seed + k`."""
+    true_boxes: bool = False
+    """The detector pipelines read the true boxes (the front camera's segmentation, what the
+    detector is trained to find) instead of a detector's: a diagnostic, privileged like `state`,
+    that needs no `detector` (`detector_obs.DetectorObsEnv`)."""
 
     def __post_init__(self) -> None:
         get_pipeline(self.pipeline)
@@ -84,7 +88,13 @@ class TrainConfig:
             raise ValueError(
                 f"{_named('demo_fraction')} must be in (0, 1), got {self.demo_fraction}"
             )
-        if get_pipeline(self.pipeline).detector_mode and not self.detector:
+        mode = get_pipeline(self.pipeline).detector_mode
+        if self.true_boxes and not mode:
+            raise ValueError(
+                f"{_named('true_boxes')} replaces a detector's boxes: it needs a detector "
+                f"pipeline (boxes, boxes-offset, pixel), not {self.pipeline}"
+            )
+        if mode and not self.true_boxes and not self.detector:
             raise ValueError(
                 f"the {self.pipeline} pipeline needs a trained detector: pass --detector DIR "
                 f"(train one with `{TRAIN_HINT}`)"
@@ -170,8 +180,8 @@ class Trainer:
     curl_config: curl.CurlConfig = curl.CurlConfig()
     """Encoder, crops and contrastive step of the curl pipeline (ignored by the others)."""
     detector: Detector | None = dataclasses.field(default=None, compare=False)
-    """The trained detector of the `boxes` and `pixel` pipelines (loaded from
-    `config.detector`), frozen; None for the others."""
+    """The trained detector of the detector pipelines (loaded from `config.detector`), frozen;
+    None for the others and with `config.true_boxes`."""
 
     def __post_init__(self) -> None:
         # The rules between the configs, here so that a run built in code meets them as the
@@ -190,7 +200,12 @@ class Trainer:
                 f"the {cfg.pipeline} pipeline sees none: train or evaluate a pipeline that "
                 "renders (image, curl, boxes, pixel), or leave it off"
             )
-        if self.pipeline.detector_mode and self.detector is None:
+        if cfg.true_boxes and self.env_config.randomize.enabled:
+            raise ValueError(
+                "--true-boxes (TrainConfig.true_boxes) draws the boxes from the scene's own "
+                "cameras: leave --randomize (EnvConfig.randomize) off"
+            )
+        if self.pipeline.detector_mode and not cfg.true_boxes and self.detector is None:
             raise ValueError(
                 f"the {self.config.pipeline} pipeline needs its detector: load it from "
                 f"{self.config.detector} with `detector.saved.load_detector`"
@@ -201,14 +216,18 @@ class Trainer:
         return get_pipeline(self.config.pipeline)
 
     def make_env(self) -> ReachEnv:
-        return ReachEnv(dataclasses.replace(self.env_config, render=self.pipeline.render))
+        # The true boxes come from a segmentation of their own: the env's frames would go unread.
+        render = self.pipeline.render and not self.config.true_boxes
+        return ReachEnv(dataclasses.replace(self.env_config, render=render))
 
     def make_vec(self, num_envs: int) -> VecReachEnv | DetectorObsEnv:
-        """`num_envs` batched envs, wrapped with the detector for the detector pipelines."""
+        """`num_envs` batched envs, wrapped with the detector (or the true boxes) for the
+        detector pipelines."""
         vec = VecReachEnv(self.make_env(), num_envs)
         if self.pipeline.detector_mode is None:
             return vec
-        return DetectorObsEnv(vec, self.pipeline.detector_mode, self.detector)
+        detector = None if self.config.true_boxes else self.detector
+        return DetectorObsEnv(vec, self.pipeline.detector_mode, detector)
 
     def init(self, key: jax.Array) -> TrainState:
         """Fresh run: envs reset, agent initialised, demos (if any) recorded into the buffers."""
@@ -296,7 +315,10 @@ class Trainer:
                 batch = jax.lax.with_sharding_constraint(batch, batch_sharding)
             if state.aux is not None:  # CURL: crops + SAC + contrastive step, interleaved
                 return curl.update(state.agent, state.aux, batch, update_key)
-            agent, metrics = sac.update(state.agent, batch, update_key)
+            if pipe.shift:  # DrQ: SAC on shifted views
+                agent, metrics = curl.shift_update(state.agent, batch, update_key, pipe.shift)
+            else:
+                agent, metrics = sac.update(state.agent, batch, update_key)
             return agent, None, metrics
 
         def skip(state: TrainState, key: jax.Array):

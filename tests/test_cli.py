@@ -174,6 +174,20 @@ def test_behaviour_cloning_lowers_the_entropy_target_unless_given(flags, target)
     assert sac_config.target_entropy == target
 
 
+def test_pipeline_and_reward_alone_give_their_recipes_and_flags_win():
+    pixel = train.TrainArgs(pipeline="pixel", detector=Path("det"), demos=4, demo_mode="separate")
+    _, _, sac_config = train.build_configs(pixel)
+    assert sac_config.bc_weight == runs.PIXEL_BC_WEIGHT
+    _, _, sac_config = train.build_configs(dataclasses.replace(pixel, bc_weight=0.0))
+    assert sac_config.bc_weight == 0.0
+    sparse = train.TrainArgs(reward="sparse", demos=4, demo_mode="separate")
+    assert train.build_configs(sparse)[0].demo_fraction == runs.SPARSE_DEMO_FRACTION
+    given = dataclasses.replace(sparse, demo_fraction=0.3)
+    assert train.build_configs(given)[0].demo_fraction == 0.3
+    truth = train.TrainArgs(pipeline="boxes-offset", true_boxes=True)
+    assert train.build_configs(truth)[0].true_boxes and truth.detector is None
+
+
 def test_randomize_flags_give_the_env_its_ranges():
     args = train.TrainArgs(pipeline="curl", randomize="default", randomize_scale=1.5)
     _, env_config, _ = train.build_configs(args)

@@ -21,6 +21,7 @@ from jit_count import CountingJit
 
 from mjx_reach import checkpoint, curl, evaluation, networks, sac, training
 from mjx_reach.env import EnvConfig
+from mjx_reach.pipelines import get_pipeline
 
 # About halves the CPU compiles; every comparison is between runs of the same compiled functions.
 FAST_COMPILE = {"xla_backend_optimization_level": 0}
@@ -343,16 +344,69 @@ def test_curl_run_has_finite_losses_and_traces_once(curl_run):
     assert compiled.epoch.traces == 1
 
 
-def test_image_run_has_finite_losses():
-    compiled = _compile(IMAGE_TRAINER)
-    state = compiled.init(jax.random.key(2))
+def test_shift_step_is_a_sac_step_on_shifted_views(agent_and_curl):
+    """Padding 0 leaves the batch as it is: the step is then SAC's own, on the same key (to
+    float tolerance: two programs, fused apart); padding 4 shifts `obs` and `next_obs` each by
+    its own offsets and changes nothing else."""
+    agent, _ = agent_and_curl
+    batch, key = _batch(jax.random.key(20)), jax.random.key(21)
+    unshifted, _ = _jit(curl.shift_step, static_argnums=3)(agent, batch, key, 0)
+    sac_step, _ = _jit(sac.gradient_step)(agent, batch, jax.random.split(key)[1])
+    chex.assert_trees_all_close(unshifted, sac_step, rtol=1e-5, atol=1e-6)
+    shifted, _ = _jit(curl.shift_step, static_argnums=3)(agent, batch, key, 4)
+    with pytest.raises(AssertionError):
+        chex.assert_trees_all_close(shifted, sac_step, rtol=1e-5, atol=1e-6)
+
+    views = _jit(curl.crop_views, static_argnums=(3, 4))(*jax.random.split(key), batch, None, 4)
+    for part in ("obs", "next_obs"):
+        assert views[part]["pixels"].shape == batch[part]["pixels"].shape
+        assert not np.array_equal(views[part]["pixels"], batch[part]["pixels"])
+        np.testing.assert_array_equal(views[part]["joints"], batch[part]["joints"])
+    for field in ("action", "reward", "terminal"):
+        np.testing.assert_array_equal(views[field], batch[field])
+    # Independent offsets: the same frames in obs and next_obs are not shifted alike.
+    same = {**batch, "next_obs": batch["obs"]}
+    views = _jit(curl.crop_views, static_argnums=(3, 4))(*jax.random.split(key), same, None, 4)
+    assert not np.array_equal(views["obs"]["pixels"], views["next_obs"]["pixels"])
+
+
+@pytest.fixture(scope="module")
+def image_runs() -> dict[str, tuple[training.TrainState, dict[str, Any]]]:
+    """One epoch of `image` and of `image-aug` from the same fresh state."""
+    runs = {}
+    for name in ("image", "image-aug"):
+        trainer = dataclasses.replace(
+            IMAGE_TRAINER, config=dataclasses.replace(IMAGE_TRAINER.config, pipeline=name)
+        )
+        compiled = _compile(trainer)
+        runs[name] = compiled.epoch(compiled.init(jax.random.key(2)))
+    return runs
+
+
+def test_image_run_has_finite_losses(image_runs):
+    state, metrics = image_runs["image"]
     assert state.aux is None
     assert "pixel_encoder" in state.agent.critic_params["encoder"]
-    state, metrics = compiled.epoch(state)
     _assert_finite(metrics, SAC_LOSS_KEYS)
     assert not any(k in metrics for k in CURL_KEYS)
     assert int(state.agent.step) > 0
     assert _trees_equal(state.agent.actor_params["encoder"], state.agent.critic_params["encoder"])
+
+
+def test_image_aug_differs_from_image_only_in_what_it_learns_from(image_runs):
+    """Same network, acting on whole frames (the shifts' centre view, curl.center_crop); the
+    envs, actions and buffer of an epoch are image's until its first update, then the learned
+    weights part."""
+    image, aug = get_pipeline("image"), get_pipeline("image-aug")
+    assert aug.make_encoder() == image.make_encoder() and aug.shift > 0 and not image.shift
+    assert aug.make_encoder().pixel_encoder.crop_size is None
+    (plain, _), (shifted, metrics) = image_runs["image"], image_runs["image-aug"]
+    _assert_finite(metrics, SAC_LOSS_KEYS)
+    assert shifted.aux is None
+    warm = SAC_CONFIG.min_replay_size // IMAGE_TRAINER.config.num_envs  # steps before updates
+    first = lambda state: jax.tree.map(lambda x: np.asarray(x[:warm]), state.buffer.data)  # noqa: E731
+    assert _trees_equal(first(plain), first(shifted))
+    assert not _trees_equal(plain.agent.critic_params, shifted.agent.critic_params)
 
 
 def test_curl_checkpoint_restores_and_evaluates(curl_run, tmp_path):

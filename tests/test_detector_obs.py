@@ -1,5 +1,6 @@
-"""The detector pipelines (`boxes`, `pixel`): the FIFO rule, observation shapes, skipped misses,
-and a tiny training run of each through `Trainer` with a frozen (untrained) detector.
+"""The detector pipelines (`boxes`, `boxes-offset`, `pixel`): the FIFO rule, observation shapes,
+skipped misses, the true boxes of `--true-boxes`, and a tiny training run through `Trainer` with
+a frozen (untrained) detector.
 
 32x32 frames and a 0.25-width detector keep the CPU compiles small; what is checked is the
 plumbing (shapes, when detections are pushed or held), not detection quality (test_detector.py).
@@ -14,11 +15,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_reach import detector_obs, sac, training
+from mjx_reach import detector_obs, randomize, runs, sac, training
 from mjx_reach.detector.config import ModelConfig
 from mjx_reach.detector.model import Detections, Detector, init_params
 from mjx_reach.detector_obs import DETECT_EVERY, HISTORY, DetectorObsEnv
-from mjx_reach.env import EnvConfig, ReachEnv, VecReachEnv
+from mjx_reach.env import DETECTOR_CAMERA, EnvConfig, ReachEnv, VecReachEnv
 
 FAST_COMPILE = {"xla_backend_optimization_level": 0}
 SIZE = 32
@@ -33,19 +34,29 @@ def untrained() -> Detector:
     return Detector(DET_CONFIG, init_params(DET_CONFIG, jax.random.key(0)))
 
 
-def test_push_distances_skips_misses_and_restarts_episodes():
+def test_push_readings_skips_misses_and_restarts_episodes():
     history = jnp.asarray([[1.0, 2, 3, 4, 5]] * 4)
-    distance = jnp.asarray([9.0, 9.0, 7.0, 7.0])
+    distance = jnp.asarray([[9.0], [9.0], [7.0], [7.0]])
     push = jnp.asarray([True, False, True, False])
     new_episode = jnp.asarray([False, False, True, True])
-    out = np.asarray(detector_obs.push_distances(history, distance, push, new_episode))
+    out = np.asarray(detector_obs.push_readings(history, distance, push, new_episode))
     np.testing.assert_array_equal(out[0], [2, 3, 4, 5, 9])  # pushed, newest last
     np.testing.assert_array_equal(out[1], [1, 2, 3, 4, 5])  # a miss pushes nothing
     np.testing.assert_array_equal(out[2], [7] * HISTORY)  # new episode: filled with the first
     np.testing.assert_array_equal(out[3], [0] * HISTORY)  # new episode, first detection missed
-    # A per-env flag of the wrong length is refused, not broadcast.
+    # Readings of two values (the offsets) move as pairs.
+    pairs = jnp.arange(2.0 * 2 * HISTORY).reshape(2, 2 * HISTORY)
+    offset = jnp.asarray([[-1.0, 0.5], [0.25, -2.0]])
+    out = np.asarray(
+        detector_obs.push_readings(pairs, offset, jnp.asarray([True, True]), push[1:3])
+    )
+    np.testing.assert_array_equal(out[0], [*np.asarray(pairs[0, 2:]), -1.0, 0.5])
+    np.testing.assert_array_equal(out[1], [0.25, -2.0] * HISTORY)
+    # A per-env flag or a history of the wrong length is refused, not broadcast.
     with pytest.raises(AssertionError, match="shape"):
-        detector_obs.push_distances(history, distance, push[:1], new_episode)
+        detector_obs.push_readings(history, distance, push[:1], new_episode[:1])
+    with pytest.raises(AssertionError, match="shape"):
+        detector_obs.push_readings(history, jnp.zeros((4, 2)), push, new_episode)
 
 
 class FakeDetect:
@@ -93,6 +104,16 @@ def test_boxes_pushes_every_fifth_step_and_skips_missing_detections(vec, untrain
     wrapped = DetectorObsEnv(vec, "boxes", untrained)
     wrapped._detect = FakeDetect()
     first, (obs, step, _) = _rollout(wrapped, 11)
+    # The offset mode pushes on the same steps the signed offset whose norm is that distance.
+    signed = DetectorObsEnv(vec, "offset", untrained)
+    signed._detect = FakeDetect()
+    first_offsets, (offsets, _, _) = _rollout(signed, 11)
+    assert offsets.shape == (11, NUM_ENVS, 2 * HISTORY)
+    for ours, theirs in ((first_offsets, first), (offsets, obs)):
+        pairs = ours.reshape(*ours.shape[:-1], HISTORY, 2)
+        np.testing.assert_allclose(np.linalg.norm(pairs, axis=-1), theirs, rtol=1e-6)
+    # FakeDetect's ball centre (0.45, 0.45) lies down-right of its head's (0.5 * level + 0.025).
+    assert np.all(offsets[-1, 0] > 0)
     assert first.shape == (NUM_ENVS, HISTORY) and obs.shape == (11, NUM_ENVS, HISTORY)
     np.testing.assert_array_equal(obs[:, 1], 0.0)  # env 1 never detects: nothing pushed
     assert np.all(first[0] == first[0, 0]) and first[0, 0] > 0  # filled with the first reading
@@ -122,6 +143,44 @@ def test_wrapper_checks_its_inputs(untrained):
     other_size = VecReachEnv(ReachEnv(dataclasses.replace(ENV_CONFIG, image_size=16)), 2)
     with pytest.raises(ValueError, match="32px"):
         DetectorObsEnv(other_size, "pixel", untrained)
+
+
+def test_true_boxes_need_no_detector_and_find_the_ball_where_it_projects():
+    """The true boxes (the segmentation's) from an env that renders nothing itself: the ball's
+    box centre is the pinhole projection of its centre, to within the pixel grid."""
+    no_render = VecReachEnv(ReachEnv(dataclasses.replace(ENV_CONFIG, render=False)), 8)
+    wrapped = DetectorObsEnv(no_render, "pixel", None)
+    state = jax.device_get(jax.jit(wrapped.reset)(jax.random.key(3)))
+    assert "pixels" not in state.obs
+    m = no_render.env.mj_model
+    cam = m.camera(DETECTOR_CAMERA).id
+    rel = np.einsum(
+        "eki,ek->ei",
+        state.data.cam_xmat[:, cam],
+        state.info["target_pos"] - state.data.cam_xpos[:, cam],
+    )  # the ball in the camera frame (looking along -z, y up)
+    focal = 0.5 / np.tan(np.radians(m.cam_fovy[cam]) / 2)  # in image widths
+    projected = 0.5 + focal * np.stack([rel[:, 0], -rel[:, 1]], axis=-1) / -rel[:, 2:]
+    seen = np.any(state.obs["ball_px"] != 0, axis=-1)
+    assert seen.sum() >= 4, "too few balls in view to check"
+    np.testing.assert_allclose(state.obs["ball_px"][seen], projected[seen], rtol=0, atol=1 / SIZE)
+
+
+def test_true_boxes_replace_the_detector_and_the_frames_in_a_run():
+    with pytest.raises(ValueError, match="detector pipeline"):
+        training.TrainConfig(true_boxes=True)
+    config = training.TrainConfig(
+        pipeline="boxes-offset", true_boxes=True, num_envs=NUM_ENVS, demos=2
+    )
+    trainer = training.Trainer(config, ENV_CONFIG, SAC_CONFIG)  # no detector
+    assert not trainer.make_env().config.render and runs.load_detector(config) is None
+    shapes = jax.eval_shape(trainer.init, jax.random.key(0))  # demos included; no compile
+    stored = shapes.buffer.data["obs"]
+    assert set(stored) == {"joints", "offsets"}
+    assert stored["offsets"].shape[1:] == (NUM_ENVS, 2 * HISTORY)
+    randomized = dataclasses.replace(ENV_CONFIG, randomize=randomize.PRESETS["default"])
+    with pytest.raises(ValueError, match="randomize"):
+        training.Trainer(config, randomized, SAC_CONFIG)
 
 
 def test_detector_pipelines_need_a_detector():

@@ -232,25 +232,31 @@ def test_detector_policy_keeps_the_env_memory_and_matches_the_jax_actor(
         assert new_episode.sum() == 2 and len(np.unique(obs[key][:, -1])) == 3
 
 
-def test_boxes_memory_skips_misses_as_the_env_does(tmp_path, recorded, trained):
-    """Misses, scripted: nothing is pushed, and a first miss leaves zeros (`push_distances`)."""
+@pytest.mark.parametrize(("name", "mode"), [("boxes", "boxes"), ("boxes-offset", "offset")])
+def test_boxes_memory_skips_misses_as_the_env_does(tmp_path, recorded, trained, name, mode):
+    """Misses, scripted: nothing is pushed, and a first miss leaves zeros (`push_readings`); the
+    boxes-offset memory holds the signed offsets (dx, dy) where boxes holds their norms."""
     obs, _, _ = recorded
-    agent_obs = {"joints": obs["joints"], "boxes": obs["boxes"]}
-    agent = _agent(agent_obs, get_pipeline("boxes").make_encoder(), share_encoder=False)
-    pi = policy.load(_export(tmp_path, agent, "boxes", trained))
+    key = detector_obs.OBS_KEY[mode]
+    width = detector_obs.obs_size(mode)
+    agent_obs = {"joints": obs["joints"], key: np.zeros((len(obs["joints"]), width), np.float32)}
+    agent = _agent(agent_obs, get_pipeline(name).make_encoder(), share_encoder=False)
+    pi = policy.load(_export(tmp_path, agent, name, trained))
+    assert pi.memory.shape == (width,)
     found = [False, True, False, True, True, False, True]  # at steps 0, 5, 10, ...
-    history = jnp.zeros((1, detector_obs.HISTORY))
+    history = jnp.zeros((1, width))
     for i, hit in enumerate(found):
-        centres = np.asarray([[0.1 * i, 0.0], [0.0, 0.0]], np.float32)
+        centres = np.asarray([[0.1 * i, 0.3], [0.2, 0.1]], np.float32)
         pi.detect = lambda image, c=centres, f=hit: (np.asarray([f, True]), c)
         for _ in range(detector_obs.DETECT_EVERY):
             pi.observe(obs["pixels"][0], obs["joints"][0])
-        distance = jnp.asarray([np.linalg.norm(centres[HEAD] - centres[1])], jnp.float32)
-        history = detector_obs.push_distances(
-            history, distance, jnp.asarray([hit]), jnp.asarray([i == 0])
+        offset = jnp.asarray(centres[1:] - centres[HEAD])  # head to ball, (1, 2)
+        reading = offset if mode == "offset" else jnp.linalg.norm(offset, axis=-1, keepdims=True)
+        history = detector_obs.push_readings(
+            history, reading, jnp.asarray([hit]), jnp.asarray([i == 0])
         )
         np.testing.assert_allclose(pi.memory, np.asarray(history[0]), rtol=0, atol=1e-7)
-    assert pi.memory[-1] > 0 and pi.memory[0] == 0
+    assert pi.memory[-1] != 0 and pi.memory[0] == 0
 
 
 def test_loading_and_acting_import_no_jax(tmp_path, recorded, trained):

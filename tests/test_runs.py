@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 
 from mjx_reach import runs, sac, training
@@ -47,3 +49,55 @@ def test_trainer_refuses_negative_cloning_weight():
     config = training.TrainConfig(demos=4, demo_mode="separate")
     with pytest.raises(ValueError, match="--bc-weight -1"):
         training.Trainer(config, EnvConfig(), sac.SACConfig(bc_weight=-1.0))
+
+
+@pytest.mark.parametrize("backend", ["cpu", "gpu"])
+def test_pipeline_recipes_are_the_defaults_unless_given(monkeypatch, backend):
+    """`--pipeline X` alone gets X's measured recipe: more updates per env step on a GPU for the
+    pipelines that store no frames (the CPU preset keeps its own), cloning for pixel's separate
+    demos, half of every batch from the demos with the sparse reward."""
+    monkeypatch.setattr(runs.jax, "default_backend", lambda: backend)
+    preset = runs.default_sac_config().updates_per_step
+    gpu = backend == "gpu"
+    for pipeline in ("state", "boxes", "boxes-offset", "pixel"):
+        for reward in ("continuous", "sparse"):
+            expected = runs.GPU_UPDATES_PER_STEP[reward] if gpu else preset
+            assert runs.sac_config(pipeline, reward).updates_per_step == expected
+    for pipeline in ("image", "image-aug", "curl"):
+        assert runs.sac_config(pipeline, "continuous").updates_per_step == preset
+    assert runs.sac_config("state", "continuous", "paper") == sac.SACConfig.paper()
+    assert runs.sac_config("state", "continuous", updates_per_step=8).updates_per_step == 8
+
+    cloned = runs.sac_config("pixel", "continuous", separate_demos=True)
+    assert cloned.bc_weight == runs.PIXEL_BC_WEIGHT
+    assert cloned.target_entropy == runs.BC_TARGET_ENTROPY
+    off = runs.sac_config("pixel", "continuous", separate_demos=True, bc_weight=0.0)
+    assert off.bc_weight == 0.0 and off.target_entropy is None
+    for pipeline, separate in (("pixel", False), ("state", True), ("boxes", True)):
+        assert runs.sac_config(pipeline, "continuous", separate_demos=separate).bc_weight == 0.0
+
+    assert runs.demo_fraction("sparse") == runs.SPARSE_DEMO_FRACTION
+    assert runs.demo_fraction("continuous") == training.TrainConfig().demo_fraction
+    assert runs.demo_fraction("sparse", 0.1) == 0.1
+
+
+def test_a_run_saved_before_the_recipes_and_options_reads_back_as_it_was(tmp_path):
+    """Saved runs hold their resolved settings: neither a default that changed since (updates per
+    env step, cloning, the demos' share) nor a field added since (`true_boxes`, `shift` of the
+    pipelines) changes what an old run's config means."""
+    old = {
+        "version": runs.CONFIG_VERSION,
+        "train": {"pipeline": "state", "num_envs": 64, "demos": 64, "demo_mode": "separate",
+                  "demo_fraction": 0.25, "seeds": 1},
+        "env": {"reward": "sparse"},
+        "sac": {"updates_per_step": 16, "bc_weight": 0.0, "init_alpha": 0.01},
+    }  # fmt: skip
+    trainer = runs.trainer_from_json(old, tmp_path)
+    assert trainer.config.true_boxes is False and trainer.config.demo_fraction == 0.25
+    assert trainer.pipeline.shift == 0 and trainer.make_env().config.reward == "sparse"
+    assert trainer.sac_config.updates_per_step == 16 and trainer.sac_config.bc_weight == 0.0
+    assert trainer.sac_config == dataclasses.replace(
+        sac.SACConfig(), updates_per_step=16, init_alpha=0.01
+    )
+    again = runs.trainer_from_json(runs.configs_to_json(trainer), tmp_path)
+    assert again == trainer

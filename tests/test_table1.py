@@ -44,8 +44,17 @@ def test_every_cell_is_a_command_train_py_accepts():
         assert (parsed.demos == 256) == cell.endswith("+demos")
         if cell.endswith("+demos"):
             assert parsed.demo_mode == "separate"
-        # Every detector cell shares the one detector.
+        # Every detector cell shares the one detector; the true-box cells need none.
         assert (parsed.detector == Path("/shared/det")) == row.detector
+        assert parsed.true_boxes == row.name.endswith("-truth")
+        # No recipe flags: each is train.py's default for the cell's pipeline and reward.
+        recipe = ("--updates-per-step", "--demo-fraction", "--bc-weight", "--target-entropy")
+        assert not set(command) & set(recipe)
+    assert table1.CELLS[: 2 * len(table1.PAPER_ROWS)] == tuple(
+        f"{name}{suffix}"
+        for name in ("state-sparse", "state", "boxes", "pixel", "image", "curl")
+        for suffix in ("", "+demos")
+    )
     with pytest.raises(ValueError, match="no cell 'nope'"):
         table1.row_of("nope")
 

@@ -4,7 +4,9 @@ Boxes are in [0, 1] image coordinates, as corners `(x0, y0, x1, y1)` or centres 
 Training matches default boxes to the ground truth by IoU (>= 0.5, plus the best default box of
 every object even below 0.5, which the tiny ball needs) and encodes offsets with variances 0.1
 (centre) / 0.2 (size); inference decodes them and runs a fixed-size greedy NMS per class, so every
-shape is static and the detector jits and vmaps over envs.
+shape is static and the detector jits and vmaps over envs. `boxes_from_segmentation` gives the
+ground truth of a frame from its geom-id segmentation (the training labels, and the true boxes of
+`TrainConfig.true_boxes`).
 """
 
 from __future__ import annotations
@@ -165,3 +167,35 @@ def nms(
 def box_centers_px(boxes: jax.Array, image_size: int) -> jax.Array:
     """Centres `(..., 2)` `(u, v)` in pixels of corner boxes `(..., 4)` in [0, 1]."""
     return (boxes[..., :2] + boxes[..., 2:]) / 2 * image_size
+
+
+def boxes_from_segmentation(
+    seg: jax.Array, class_ids: Sequence[Sequence[int]], min_pixels: int
+) -> tuple[jax.Array, jax.Array]:
+    """Ground-truth boxes of one frame from its geom-id segmentation.
+
+    Args:
+      seg: (H, W) int32 geom ids (-1 background); class_ids: per object slot, the geom ids that
+        form it; min_pixels: fewer visible pixels make the slot invalid.
+
+    Returns:
+      boxes (M, 4) corner boxes in [0, 1]: the min/max pixel extents, pixel (r, c) spanning
+      [c, c + 1) x [r, r + 1); valid (M,) float32; pixels (M,) float32 visible pixel counts.
+    """
+    h, w = seg.shape
+    rows, cols = jnp.arange(h), jnp.arange(w)
+    boxes, valid, pixels = [], [], []
+    for ids in class_ids:
+        mask = jnp.isin(seg, jnp.asarray(ids))
+        in_col, in_row = jnp.any(mask, axis=0), jnp.any(mask, axis=1)
+        x0 = jnp.min(jnp.where(in_col, cols, w))
+        x1 = jnp.max(jnp.where(in_col, cols, -1)) + 1
+        y0 = jnp.min(jnp.where(in_row, rows, h))
+        y1 = jnp.max(jnp.where(in_row, rows, -1)) + 1
+        count = jnp.sum(mask)
+        ok = count >= min_pixels
+        box = jnp.stack([x0 / w, y0 / h, x1 / w, y1 / h]).astype(jnp.float32)
+        boxes.append(jnp.where(ok, box, 0.0))
+        valid.append(ok.astype(jnp.float32))
+        pixels.append(count.astype(jnp.float32))
+    return jnp.stack(boxes), jnp.stack(valid), jnp.stack(pixels)

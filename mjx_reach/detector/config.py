@@ -14,6 +14,9 @@ from mjx_reach.env import ARM_JOINTS
 NUM_CLASSES = 3
 """0 background, 1 head, 2 ball."""
 CLASS_NAMES = ("background", "head", "ball")
+HEAD_GEOMS = ("head", "finger_left", "finger_right")
+"""Geoms whose pixels form the head's box (the union of their extents)."""
+BALL_GEOM = "ball"
 MAX_OBJECTS = 2
 """Ground-truth slots per frame: slot 0 the head, slot 1 the ball (each with a validity flag)."""
 FEATURE_STRIDES = (2, 4, 8)

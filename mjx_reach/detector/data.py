@@ -12,7 +12,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -22,11 +21,10 @@ from flax import struct
 from mujoco import mjx
 
 from mjx_reach import render
-from mjx_reach.detector.config import MAX_OBJECTS, DetectorConfig
+from mjx_reach.detector.boxes import boxes_from_segmentation
+from mjx_reach.detector.config import BALL_GEOM, HEAD_GEOMS, MAX_OBJECTS, DetectorConfig
 from mjx_reach.env import ARM_JOINTS, DETECTOR_CAMERA, EnvConfig, load_model, posed_data
 
-HEAD_GEOMS = ("head", "finger_left", "finger_right")
-BALL_GEOM = "ball"
 _DEFAULT_CFG = DetectorConfig()
 _DEFAULT_ENV = EnvConfig()
 
@@ -94,38 +92,6 @@ def _posed(sim: _Sim, arm_qpos: jax.Array, ball_pos: jax.Array) -> mjx.Data:
     return jax.vmap(
         lambda q, b: posed_data(sim.mjx_model, sim.mocap, qpos0.at[sim.qpos_adr].set(q), b)
     )(arm_qpos, ball_pos)
-
-
-def boxes_from_segmentation(
-    seg: jax.Array, class_ids: Sequence[Sequence[int]], min_pixels: int
-) -> tuple[jax.Array, jax.Array]:
-    """Ground-truth boxes of one frame from its geom-id segmentation.
-
-    Args:
-      seg: (H, W) int32 geom ids (-1 background); class_ids: per object slot, the geom ids that
-        form it; min_pixels: fewer visible pixels make the slot invalid.
-
-    Returns:
-      boxes (M, 4) corner boxes in [0, 1]: the min/max pixel extents, pixel (r, c) spanning
-      [c, c + 1) x [r, r + 1); valid (M,) float32; pixels (M,) float32 visible pixel counts.
-    """
-    h, w = seg.shape
-    rows, cols = jnp.arange(h), jnp.arange(w)
-    boxes, valid, pixels = [], [], []
-    for ids in class_ids:
-        mask = jnp.isin(seg, jnp.asarray(ids))
-        in_col, in_row = jnp.any(mask, axis=0), jnp.any(mask, axis=1)
-        x0 = jnp.min(jnp.where(in_col, cols, w))
-        x1 = jnp.max(jnp.where(in_col, cols, -1)) + 1
-        y0 = jnp.min(jnp.where(in_row, rows, h))
-        y1 = jnp.max(jnp.where(in_row, rows, -1)) + 1
-        count = jnp.sum(mask)
-        ok = count >= min_pixels
-        box = jnp.stack([x0 / w, y0 / h, x1 / w, y1 / h]).astype(jnp.float32)
-        boxes.append(jnp.where(ok, box, 0.0))
-        valid.append(ok.astype(jnp.float32))
-        pixels.append(count.astype(jnp.float32))
-    return jnp.stack(boxes), jnp.stack(valid), jnp.stack(pixels)
 
 
 def render_batch(
