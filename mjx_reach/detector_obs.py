@@ -47,7 +47,7 @@ Mode = Literal["boxes", "offset", "pixel"]
 DETECT_EVERY = 5
 """Control steps between two detections of the boxes pipeline (the paper's 5)."""
 HISTORY = 5
-"""Depth of the boxes pipeline's distance FIFO."""
+"""Depth of the boxes pipelines' FIFO (of distances or offsets)."""
 OBS_KEY = {"boxes": "boxes", "offset": "offsets", "pixel": "ball_px"}
 """Observation entry each mode adds."""
 HEAD, BALL = 0, 1
@@ -109,11 +109,11 @@ class DetectorObsEnv:
             m = vec.env.mj_model
             self._class_ids = (tuple(m.geom(g).id for g in HEAD_GEOMS), (m.geom(BALL_GEOM).id,))
             size = cfg.image_size
-            self._render_seg = per_env_shard(
-                renderers.make_batch_renderer(
-                    m, size, size, vec.num_envs, cfg.render_backend, (DETECTOR_CAMERA,)
-                )
+            render = renderers.make_batch_renderer(
+                m, size, size, vec.num_envs, cfg.render_backend, (DETECTOR_CAMERA,)
             )
+            # As `VecReachEnv` renders: per device shard, but Warp is built for all envs at once.
+            self._render_seg = render if cfg.render_backend == "warp" else per_env_shard(render)
             self._locate = self._true_boxes
             return
         if not cfg.render:

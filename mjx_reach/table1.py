@@ -8,9 +8,14 @@ Each cell is one `train.py` run of all its seeds (`--seeds N`, one vmapped progr
 `<out>/<cell>/run`, beside its `command.txt` and `train.log`. A cell is done once its
 `<out>/<cell>/result.json` is written; a run cut short (a
 device call that ends) resumes from its last checkpoint on the next call, so a call loses at most
-the epochs since that checkpoint. The detector cells (`boxes`, `pixel`) share one detector: the
-`--detector` given, or one trained once into `<out>/detector`. After every cell the table
-(`--doc`, default docs/TABLE1.md) and its figure are rewritten from every finished cell.
+the epochs since that checkpoint. The detector cells (`boxes`, `boxes-offset`, `pixel`) share
+one detector: the `--detector` given, or one trained once into `<out>/detector`; the
+`--true-boxes` cells need none. After every cell the table (`--doc`, default docs/TABLE1.md) and
+its figure are rewritten from every finished cell.
+
+The rows carry no recipe flags: each pipeline's measured recipe is train.py's default
+(`runs.sac_config`, `runs.demo_fraction`). The paper's 12 cells come first; the rows after them
+(`EXTRA_ROWS`) are not the paper's, and sit beside the paper's figures of the row each changes.
 
 Success is counted as the paper does (the share of successes in the last 1,000 training
 episodes, sampled policy), read per seed where each seed's episode count first reaches 1/3, 2/3
