@@ -561,7 +561,7 @@ def evaluate(args: EvalArgs) -> None:
     agent = training.select_seed(state.agent, 0)  # the video's
     if args.video is not None:
         if trainer.pipeline.render:  # the pipeline's own env, detector wrapper included
-            video_vec = trainer.make_vec(1)
+            video_vec = trainer.make_vec(1, render=True)
         else:
             env_config = dataclasses.replace(trainer.make_env().config, render=True)
             video_vec = VecReachEnv(ReachEnv(env_config), 1)

@@ -37,8 +37,8 @@ GPU_UPDATES_PER_STEP = {"continuous": 64, "sparse": 32}
 """Default gradient updates per env step, by reward, of the pipelines that store no frames
 (`state`, `boxes`, `boxes-offset`, `pixel`) with the default preset on a GPU: the recipes of
 docs/RESULTS.md (state 99.9% and pixel 98.7% at 3,000 episodes with 64; sparse state with 32).
-The CPU preset keeps its 4 (64 would make `python train.py` learn ~16x slower), and the frame
-pipelines the preset's 16."""
+The CPU preset keeps its 4 (64 would be 16 times the gradient steps of `python train.py`), and
+the frame pipelines the preset's 16."""
 SPARSE_DEMO_FRACTION = 0.5  # default demo share of every batch with a sparse reward
 PIXEL_BC_WEIGHT = 10.0  # default behaviour cloning of the pixel pipeline's demos (separate buffer)
 RUN_DETECTOR = "detector"

@@ -301,7 +301,8 @@ def write_report(args: Table1Args) -> None:
         f"{' / '.join(marks)} episodes beside the paper's 10k / 20k / 30k. Greedy: the greedy "
         "policy on fresh episodes at the end (where the run measured it). Episodes to 95%: the "
         "first epoch with a full window of episodes at >= 95%, mean over the seeds that reached "
-        "it.",
+        "it. The rows after the paper's six are not the paper's (docs/RESULTS.md says how each "
+        "departs from it); their paper columns are those of the paper's row each changes.",
         "",
         f"| row | demos | ours {marks[0]} | {marks[1]} | {marks[2]} | paper 10k | 20k | 30k "
         "| episodes to 95% | greedy | wall clock | card |",

@@ -215,15 +215,17 @@ class Trainer:
     def pipeline(self) -> Pipeline:
         return get_pipeline(self.config.pipeline)
 
-    def make_env(self) -> ReachEnv:
-        # The true boxes come from a segmentation of their own: the env's frames would go unread.
-        render = self.pipeline.render and not self.config.true_boxes
+    def make_env(self, render: bool | None = None) -> ReachEnv:
+        """The env; `render`: whether it draws its frames, default when the pipeline reads them
+        (not with the true boxes, which come from a segmentation of their own)."""
+        if render is None:
+            render = self.pipeline.render and not self.config.true_boxes
         return ReachEnv(dataclasses.replace(self.env_config, render=render))
 
-    def make_vec(self, num_envs: int) -> VecReachEnv | DetectorObsEnv:
-        """`num_envs` batched envs, wrapped with the detector (or the true boxes) for the
-        detector pipelines."""
-        vec = VecReachEnv(self.make_env(), num_envs)
+    def make_vec(self, num_envs: int, render: bool | None = None) -> VecReachEnv | DetectorObsEnv:
+        """`num_envs` batched envs (`render` as `make_env`'s), wrapped with the detector (or the
+        true boxes) for the detector pipelines."""
+        vec = VecReachEnv(self.make_env(render), num_envs)
         if self.pipeline.detector_mode is None:
             return vec
         detector = None if self.config.true_boxes else self.detector

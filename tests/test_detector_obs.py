@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_reach import detector_obs, randomize, runs, sac, training
+from mjx_reach import detector_obs, export, randomize, runs, sac, training
 from mjx_reach.detector.config import ModelConfig
 from mjx_reach.detector.model import Detections, Detector, init_params
 from mjx_reach.detector_obs import DETECT_EVERY, HISTORY, DetectorObsEnv
@@ -166,7 +166,7 @@ def test_true_boxes_need_no_detector_and_find_the_ball_where_it_projects():
     np.testing.assert_allclose(state.obs["ball_px"][seen], projected[seen], rtol=0, atol=1 / SIZE)
 
 
-def test_true_boxes_replace_the_detector_and_the_frames_in_a_run():
+def test_true_boxes_replace_the_detector_and_the_frames_in_a_run(tmp_path):
     with pytest.raises(ValueError, match="detector pipeline"):
         training.TrainConfig(true_boxes=True)
     config = training.TrainConfig(
@@ -178,6 +178,12 @@ def test_true_boxes_replace_the_detector_and_the_frames_in_a_run():
     stored = shapes.buffer.data["obs"]
     assert set(stored) == {"joints", "offsets"}
     assert stored["offsets"].shape[1:] == (NUM_ENVS, 2 * HISTORY)
+    # A video of such a run asks for the frames the run itself never draws.
+    video = jax.eval_shape(trainer.make_vec(1, render=True).reset, jax.random.key(0)).obs
+    assert video["pixels"].shape[0] == 1 and video["offsets"].shape == (1, 2 * HISTORY)
+    # A real arm has no segmentation: such a run is not exported.
+    with pytest.raises(ValueError, match="true boxes"):
+        export.export_run(tmp_path / "policy.npz", trainer, tmp_path, {})
     randomized = dataclasses.replace(ENV_CONFIG, randomize=randomize.PRESETS["default"])
     with pytest.raises(ValueError, match="randomize"):
         training.Trainer(config, randomized, SAC_CONFIG)
