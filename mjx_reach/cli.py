@@ -28,6 +28,10 @@ class TrainFlags(training.TrainConfig):
     value is the CLI's one-line error (checked before anything touches the disk), not a
     traceback out of the parser."""
 
+    demo_fraction: float | None = None
+    """Share of every batch from the demo buffer with --demo-mode separate; default 0.25, 0.5
+    with --reward sparse (its measured recipe)."""
+
     def __post_init__(self) -> None:
         pass
 
@@ -55,7 +59,9 @@ class TrainArgs:
     batch_size: int | None = None
     """Override the preset's batch size."""
     updates_per_step: int | None = None
-    """Override the preset's gradient updates per env step."""
+    """Gradient updates per env step; default the preset's (4 on a CPU, 16 on a GPU), except on
+    a GPU for the pipelines that store no frames (state, boxes, boxes-offset, pixel): 64, or 32
+    with --reward sparse (their measured recipes, docs/RESULTS.md)."""
     init_alpha: float | None = None
     """Initial temperature alpha; default the preset's 0.2, except 0.01 for --reward sparse: its
     reward of 1 per success is 100x smaller than the continuous bonus, and at 0.2 the entropy
@@ -64,10 +70,11 @@ class TrainArgs:
     """The temperature's entropy target; default -|A| = -6, except -18 with --bc-weight: cloning
     holds the entropy under -6, and against that target alpha climbs until the run collapses
     (docs/RESULTS.md)."""
-    bc_weight: float = 0.0
+    bc_weight: float | None = None
     """Behaviour cloning of the demo share of every batch (TD3+BC's scale-free weight; needs
-    --demo-mode separate); 0: off. The pixel recipe uses 10 (with the entropy target it implies,
-    see --target-entropy)."""
+    --demo-mode separate); 0: off. Default off, except 10 for the pixel pipeline with
+    --demo-mode separate (its measured recipe, with the entropy target it implies, see
+    --target-entropy)."""
     backup_entropy: bool | None = None
     """Entropy bonus in the critic target; default on, except off for --reward sparse (a sparse
     reward with termination on success cannot outweigh the bonus the agent loses by ending)."""
@@ -182,11 +189,15 @@ def build_configs(args: TrainArgs) -> tuple[training.TrainConfig, EnvConfig, sac
         flags.pipeline,
         args.reward,
         args.preset,
+        separate_demos=flags.demos > 0 and flags.demo_mode == "separate",
         **sizes,
         init_alpha=args.init_alpha,
         target_entropy=args.target_entropy,
         bc_weight=args.bc_weight,
         backup_entropy=args.backup_entropy,
+    )
+    flags = dataclasses.replace(
+        flags, demo_fraction=runs.demo_fraction(args.reward, flags.demo_fraction)
     )
     if flags.detector is not None:  # absolute, so `train.py eval` finds it from anywhere
         flags = dataclasses.replace(flags, detector=str(Path(flags.detector).absolute()))
