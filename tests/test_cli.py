@@ -176,17 +176,17 @@ def test_behaviour_cloning_lowers_the_entropy_target_unless_given(flags, target)
 
 
 def test_pipeline_and_reward_alone_give_their_recipes_and_flags_win():
-    pixel = train.TrainArgs(pipeline="pixel", detector=Path("det"), demos=4, demo_mode="separate")
-    _, _, sac_config = train.build_configs(pixel)
+    pixel = TrainArgs(TrainFlags(pipeline="pixel", detector="det", demos=4, demo_mode="separate"))
+    _, _, sac_config = build_configs(pixel)
     assert sac_config.bc_weight == runs.PIXEL_BC_WEIGHT
-    _, _, sac_config = train.build_configs(dataclasses.replace(pixel, bc_weight=0.0))
+    _, _, sac_config = build_configs(dataclasses.replace(pixel, bc_weight=0.0))
     assert sac_config.bc_weight == 0.0
-    sparse = train.TrainArgs(reward="sparse", demos=4, demo_mode="separate")
-    assert train.build_configs(sparse)[0].demo_fraction == runs.SPARSE_DEMO_FRACTION
-    given = dataclasses.replace(sparse, demo_fraction=0.3)
-    assert train.build_configs(given)[0].demo_fraction == 0.3
-    truth = train.TrainArgs(pipeline="boxes-offset", true_boxes=True)
-    assert train.build_configs(truth)[0].true_boxes and truth.detector is None
+    sparse = TrainArgs(TrainFlags(demos=4, demo_mode="separate"), reward="sparse")
+    assert build_configs(sparse)[0].demo_fraction == runs.SPARSE_DEMO_FRACTION
+    given = dataclasses.replace(sparse, train=dataclasses.replace(sparse.train, demo_fraction=0.3))
+    assert build_configs(given)[0].demo_fraction == 0.3
+    truth = TrainArgs(TrainFlags(pipeline="boxes-offset", true_boxes=True))
+    assert build_configs(truth)[0].true_boxes and truth.train.detector is None
 
 
 def test_randomize_flags_give_the_env_its_ranges():
