@@ -5,10 +5,13 @@ tile shape and warp count asked for, plus the kernel alone without the decode in
 Warp renderer where warp-lang is installed. Poses are precomputed (random joint angles and ball
 positions); each timed call is one jitted `lax.scan` of `--steps` renders that cycles through
 `--pose-sets` batches of poses and keeps the frames in its carry, as an env step does. First it
-checks the Pallas frames against the JAX caster's on the device (seg agreement, depth error).
+checks the Pallas frames against the JAX caster's on the device (seg agreement, depth error);
+`--randomize PRESET` checks them again under that preset's per-env draws (`render.Look` colours,
+light and fields of view, moved cameras), so the kernel runs with a `Look` as Triton on a GPU.
 
     python bench/render_only.py --num-envs 1024 8192                       # GPU
     python bench/render_only.py --num-envs 8192 --tiles 8x16 16x16 16x32 --warps 1 2 4
+    python bench/render_only.py --num-envs 256 --randomize distractor --steps 2 --repeats 1
     python bench/render_only.py --num-envs 4 --image-size 16 --steps 2     # CPU smoke test
 """
 
@@ -25,8 +28,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from mjx_reach import render_pallas, renderers
-from mjx_reach.env import CAMERAS, make_pose_sampler
+from mjx_reach import randomize, render, render_pallas, renderers
+from mjx_reach.env import CAMERAS, load_model, make_pose_sampler
 
 BALL_LOW, BALL_HIGH = (0.15, -0.25, 0.05), (0.4, 0.25, 0.35)
 
@@ -77,12 +80,14 @@ def time_renderer(fn, out_of, template, poses, steps: int, repeats: int):
     return rate, num_envs * steps / min(times), compile_s
 
 
-def check_pallas(m, size, template, pallas) -> list[str]:
-    """Pallas frames against the JAX caster's on this device, one line per renderer."""
-    ref = jax.device_get(jax.jit(renderers.make_batch_renderer(m, size, size, 1))(template))
+def check_pallas(m, size, template, pallas, look=None) -> list[str]:
+    """Pallas frames against the JAX caster's on this device, one line per renderer; `look`:
+    the envs' `render.Look` (None: the scene's own)."""
+    caster = renderers.make_batch_renderer(m, size, size, 1, cameras=CAMERAS)
+    ref = jax.device_get(jax.jit(caster)(template, look))
     lines = []
     for name, pr in pallas.items():
-        got = jax.device_get(jax.jit(pr)(template))
+        got = jax.device_get(jax.jit(pr)(template, look))
         same = got.seg == ref.seg
         rel = np.abs(got.depth - ref.depth)[same] / ref.depth[same]
         ok = np.mean(same) >= 0.999 and rel.max(initial=0) <= 1e-4
@@ -93,6 +98,35 @@ def check_pallas(m, size, template, pallas) -> list[str]:
             f"{len(np.unique(ref.seg)) - 1} geoms in view: {'OK' if ok else 'MISMATCH'}"
         )
     return lines
+
+
+def check_randomized(preset: str, size: int, num_envs: int, pallas_args) -> list[str]:
+    """`check_pallas` of fresh Pallas renderers (`pallas_args`: name -> (tile, warps)) under the
+    per-env draws of randomisation `preset`, on its model (with the distractor where it has one)
+    with its cameras moved."""
+    ranges = randomize.PRESETS[preset]
+    m = load_model(distractor=ranges.distractor)
+    template, _ = make_poses(m, num_envs, 1)
+    scene = render.make_scene(m, size, size, CAMERAS)
+    randomizer = randomize.Randomizer(ranges, m, scene, (BALL_LOW, BALL_HIGH))
+    draws = jax.jit(jax.vmap(randomizer.draw))(jax.random.split(jax.random.key(0), num_envs))
+    moved = jax.jit(jax.vmap(randomizer.view))(template, draws)
+    pallas = {
+        f"{name} + randomize {preset}": render_pallas.PallasRenderer(
+            m, size, size, CAMERAS, tile=tile, num_warps=warps
+        )
+        for name, (tile, warps) in pallas_args.items()
+    }
+    # The draws must change the frames, or agreeing under them would show nothing.
+    caster = jax.jit(renderers.make_batch_renderer(m, size, size, 1, cameras=CAMERAS))
+    clean, drawn = (
+        jax.device_get(caster(d, k).rgb) for d, k in ((template, None), (moved, draws.look))
+    )
+    changed = np.mean(np.any(clean != drawn, axis=-1))
+    return [
+        f"randomize {preset}: the JAX caster's rgb changed by the draws on {changed:.2%} of pixels",
+        *check_pallas(m, size, moved, pallas, draws.look),
+    ]
 
 
 def main() -> None:
@@ -111,6 +145,11 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5, help="timed scans (median reported)")
     parser.add_argument("--pose-sets", type=int, default=4, help="pose batches cycled through")
     parser.add_argument("--no-kernel-only", action="store_true", help="skip the keys-only rows")
+    parser.add_argument(
+        "--randomize",
+        choices=[p for p in randomize.PRESETS if p != "off"],
+        help="also check the Pallas frames under this preset's draws (a Look, moved cameras)",
+    )
     args = parser.parse_args()
 
     device = jax.devices()[0]
@@ -135,7 +174,7 @@ def main() -> None:
                 m, size, size, num_envs, backend="jax", cameras=CAMERAS
             )
             rows.append(("jax caster", fn, lambda f: f.rgb, None))
-        pallas = {}
+        pallas, pallas_args = {}, {}
         if "pallas" in args.backends:
             for tile in tiles:
                 for warps in args.warps:
@@ -143,7 +182,7 @@ def main() -> None:
                         m, size, size, CAMERAS, tile=tile, num_warps=warps
                     )
                     name = f"pallas {tile[0]}x{tile[1]} w{warps}"
-                    pallas[name] = pr
+                    pallas[name], pallas_args[name] = pr, (tile, warps)
                     tests = float(jnp.mean(jax.jit(pr.tests_per_tile)(template)))
                     rows.append((name, pr, lambda f: f.rgb, tests))
                     if not args.no_kernel_only:
@@ -158,6 +197,9 @@ def main() -> None:
             small = jax.tree.map(lambda x, n=n_check: x[:n], template)
             for line in check_pallas(m, size, small, pallas):
                 print(line)
+            if args.randomize:
+                for line in check_randomized(args.randomize, size, n_check, pallas_args):
+                    print(line)
             checked = True
         for name, fn, out_of, tests in rows:
             try:

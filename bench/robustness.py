@@ -1,0 +1,488 @@
+"""Issue 18's robustness table: the greedy policy of every seed of saved runs, scored on the clean
+scene and under each randomisation part alone and all together, at the training preset's ranges
+and wider.
+
+    python bench/robustness.py runs/curl-clean runs/curl-random --out runs/robustness.jsonl
+    python bench/robustness.py clean=runs/a random=runs/b --conditions clean light "all x1.5"
+    python bench/robustness.py --report runs/gpu/robustness_*.jsonl   # the table alone
+
+A run is a `train.py` run directory (or its `checkpoints/` folder), `LABEL=DIR` to name its
+column (default: `clean-trained`, or the preset it was trained with, e.g. `default-trained`).
+The conditions (`CONDITIONS`): `clean`; each part of `randomize.GROUPS` alone at the `default`
+preset's ranges (the distractor, which `default` leaves out, at the `distractor` preset's), and
+the same at `--wide` (1.5) times them; `all` (the `default` preset) at 1x and `--wide`. Every
+condition plays the same episodes (`--seed`: the same initial poses and balls), `--episodes` of
+them for every seed of every run.
+
+Every run and condition is scored in this one process. A condition changes only the env's static
+config, so each is one compiled program, shared by every run whose env is otherwise the same (the
+clean-trained and randomised-trained runs of one command): `--compile-threads` compile them side
+by side, ahead of time, from the runs' shapes, while the runs' checkpoints are restored and the
+first conditions run. With `--wait`, compiling starts once a run's `config.json` exists (written
+by `train.py` after its init) and its checkpoint is read once `<run>/train.exit` holds train.py's
+exit status, so the programs compile while the run still trains (`bench/gpu_robustness.sh`).
+
+One JSON line per (run, condition) is appended to `--out` as each finishes (a call cut short
+keeps what finished; pairs already there are skipped), plus one per run with its training curve's
+episodes to 95% (`metrics.csv`). The Markdown table (conditions x runs, success mean and min-max
+over seeds) is printed from those lines; `--report FILE...` prints it from them alone.
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures
+import dataclasses
+import json
+import sys
+import time
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+from mjx_reach import (
+    checkpoint,
+    compilation,
+    evaluation,
+    logs,
+    randomize,
+    runs,
+    table1,
+    training,
+)
+from mjx_reach.randomize import RandomizeConfig
+
+EXIT_FILE = "train.exit"
+"""With --wait: the file in a run directory that holds train.py's exit status once it ended."""
+WIDE = 1.5  # the wider-than-training scale of the table
+CLEAN = "clean"
+ALL = "all"
+
+
+@dataclasses.dataclass(frozen=True)
+class Condition:
+    """Frames to evaluate under: `parts` of `preset` (all of it if empty) times `scale`."""
+
+    part: str
+    """`clean`, `all`, or a `randomize.GROUPS` part."""
+    preset: str
+    parts: tuple[str, ...]
+    scale: float = 1.0
+
+    @property
+    def name(self) -> str:
+        return self.part if self.scale == 1.0 else f"{self.part} x{self.scale:g}"
+
+    @property
+    def ranges(self) -> RandomizeConfig:
+        return randomize.resolve(self.preset, self.scale, self.parts)
+
+
+def conditions(wide: float = WIDE) -> tuple[Condition, ...]:
+    """The table's rows: clean, then every part alone and all together at 1x, then at `wide`."""
+    rows = []
+    for scale in (1.0, wide):
+        rows += [
+            Condition(part, "distractor" if part == "distractor" else "default", (part,), scale)
+            for part in randomize.GROUPS
+        ]
+        rows.append(Condition(ALL, "default", (), scale))
+    return (Condition(CLEAN, "off", ()), *rows)
+
+
+def pick(names: Sequence[str], wide: float = WIDE) -> tuple[Condition, ...]:
+    """The conditions named (`clean`, `light`, `all x1.5`, ...), in the table's order."""
+    every = conditions(wide)
+    unknown = sorted(set(names) - {c.name for c in every})
+    if unknown:
+        raise ValueError(
+            f"unknown conditions {unknown}; the conditions: {', '.join(c.name for c in every)}"
+        )
+    return tuple(c for c in every if c.name in names)
+
+
+def within(ranges: RandomizeConfig, trained: RandomizeConfig) -> bool:
+    """Whether every range of `ranges` is inside `trained`'s (a condition met in training)."""
+    return all(
+        getattr(ranges, f.name) <= getattr(trained, f.name)
+        for f in dataclasses.fields(RandomizeConfig)
+    )
+
+
+def preset_name(ranges: RandomizeConfig) -> str:
+    """The `randomize.PRESETS` name of `ranges`, or `custom`."""
+    return next((name for name, p in randomize.PRESETS.items() if p == ranges), "custom")
+
+
+@dataclasses.dataclass(frozen=True)
+class Run:
+    label: str
+    directory: Path
+    trainer: training.Trainer
+    """The run's own, with a renderer that runs on this machine."""
+
+    @property
+    def checkpoints(self) -> Path:
+        return checkpoint.checkpoint_dir(self.directory)
+
+    def under(self, condition: Condition) -> training.Trainer:
+        """The run's trainer, its env's frames randomised as `condition` asks."""
+        env_config = dataclasses.replace(self.trainer.env_config, randomize=condition.ranges)
+        return dataclasses.replace(self.trainer, env_config=env_config)
+
+
+def run_directory(spec: str) -> tuple[str | None, Path]:
+    """(label or None, run directory) of a `[LABEL=]DIR` argument."""
+    label, _, path = spec.rpartition("=")
+    directory = Path(path)
+    if directory.name == checkpoint.CHECKPOINT_SUBDIR:
+        directory = directory.parent
+    return label or None, directory
+
+
+def load_run(spec: str, wait_s: float | None = None) -> Run:
+    """The run of a `[LABEL=]DIR` argument, from its `config.json` (waited for up to `wait_s`
+    seconds, while train.py has not exited) or else the config of its latest checkpoint."""
+    label, directory = run_directory(spec)
+    saved = directory / "config.json"
+    if wait_s is not None:
+        _wait_for(saved, directory, wait_s, "its config.json")
+    if saved.exists():
+        config = json.loads(saved.read_text())
+    else:
+        config = checkpoint.load_config(checkpoint.checkpoint_dir(directory))
+    trainer = runs.trainer_from_json(config, directory)
+    if trainer.env_config.render_backend == "pallas" and jax.default_backend() != "gpu":
+        # Trained on a GPU: the JAX caster draws the same frames here.
+        env_config = dataclasses.replace(trainer.env_config, render_backend="jax")
+        trainer = dataclasses.replace(trainer, env_config=env_config)
+    trained = trainer.env_config.randomize
+    default = "clean-trained" if not trained.enabled else f"{preset_name(trained)}-trained"
+    return Run(label or default, directory, trainer)
+
+
+def _wait_for(path: Path, directory: Path, wait_s: float, what: str) -> None:
+    """Until `path` exists; RuntimeError once train.py has exited without it, or after `wait_s`."""
+    exit_file = directory / EXIT_FILE
+    deadline = time.monotonic() + wait_s
+    while not path.exists():
+        if exit_file.exists() and path != exit_file:
+            raise RuntimeError(
+                f"{directory}: train.py exited (status {exit_file.read_text().strip()}) "
+                f"without writing {what}"
+            )
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"{directory}: no {what} after {wait_s:.0f} s")
+        time.sleep(1.0)
+
+
+def make_program(trainer: training.Trainer, episodes: int, seed: int):
+    """`jit(agents) -> {eval/success_rate, eval/final_distance}`, one value per seed: each
+    seed's greedy policy on the same `episodes` episodes of key `seed` (as `train.py eval`)."""
+    key = jax.random.key(seed)
+
+    def one(agent):
+        return evaluation.evaluate_agent(trainer, agent, episodes, key)
+
+    return jax.jit(training.over_seeds(one, trainer.config.seeds, trainer.seeds_batched))
+
+
+def compile_program(
+    trainer: training.Trainer,
+    abstract_agents: Any,
+    episodes: int,
+    seed: int,
+    compiler_options: dict[str, Any] | None = None,
+):
+    """(compiled program, seconds to trace, lower and compile it) from the agents' shapes."""
+    start = time.perf_counter()
+    lowered = make_program(trainer, episodes, seed).lower(abstract_agents)
+    compiled = lowered.compile(compiler_options=compiler_options)
+    return compiled, time.perf_counter() - start
+
+
+def abstract_agents(trainer: training.Trainer) -> Any:
+    """Shapes and dtypes of the run's agents (seed axis first), as its checkpoint holds them."""
+    return jax.eval_shape(trainer.init_seeds, training.seed_keys(trainer.config)).agent
+
+
+def training_record(run: Run) -> dict[str, Any] | None:
+    """The run's training curve's figures per seed (None without a `metrics.csv`): episodes to
+    95% (the first epoch with a full window at >= 95%, as `mjx_reach.table1` counts it) and
+    the last epoch's success."""
+    path = run.directory / logs.CSV_NAME
+    if not path.exists():
+        return None
+    columns = logs.read_metrics(path)
+    counts = table1.seed_curves(columns, "episodes")
+    rates = table1.seed_curves(columns, table1.SUCCESS)
+    epochs = np.isfinite(counts[:, 0])  # the greedy evaluation's row has no episode count
+    counts, rates = counts[epochs], rates[epochs]
+    window = run.trainer.config.success_window
+    reached = (rates >= table1.TARGET) & (counts >= window)
+    to_target = [
+        float(counts[np.argmax(reached[:, k]), k]) if reached[:, k].any() else None
+        for k in range(rates.shape[1])
+    ]
+    return {
+        "record": "training",
+        "run": run.label,
+        "path": str(run.directory.absolute()),
+        "trained": dataclasses.asdict(run.trainer.env_config.randomize),
+        "episodes_to_95": to_target,
+        "episodes": counts[-1].tolist(),
+        "final_success": rates[-1].tolist(),
+        "wall_clock_s": float(columns["perf/wall_clock_s"][epochs][-1]),
+    }
+
+
+def done_pairs(path: Path) -> set[tuple[str, str]]:
+    """(run, condition) pairs already in the JSON lines file `path` (condition `training`: the
+    run's training record)."""
+    return {(r["run"], r.get("condition", "training")) for r in read_records([path])}
+
+
+def read_records(paths: Iterable[Path]) -> list[dict[str, Any]]:
+    records = []
+    for path in paths:
+        if path.exists():
+            lines = path.read_text().splitlines()
+            records += [json.loads(line) for line in lines if line.startswith("{")]
+    return records
+
+
+def append(path: Path, record: dict[str, Any]) -> None:
+    with path.open("a") as f:
+        f.write(json.dumps(record) + "\n")
+
+
+def evaluate_runs(
+    specs: Sequence[str],
+    chosen: Sequence[Condition],
+    out: Path,
+    episodes: int,
+    seed: int,
+    threads: int = 2,
+    wait_s: float | None = None,
+    compiler_options: dict[str, Any] | None = None,
+) -> None:
+    """Score every run of `specs` under every condition of `chosen`, appending to `out` (the
+    arguments are `main`'s flags; `compiler_options` go to XLA, e.g. a lower optimisation level
+    for quicker CPU tests)."""
+    done = done_pairs(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    device = jax.devices()[0].device_kind
+    with concurrent.futures.ThreadPoolExecutor(max_workers=threads) as pool:
+        loaded = [load_run(spec, wait_s) for spec in specs]
+        labels = [run.label for run in loaded]
+        if len(set(labels)) < len(labels):
+            raise ValueError(f"two runs share a label ({labels}): name them LABEL=DIR")
+        # One program per distinct env, compiled ahead from the shapes, in the table's order.
+        programs: dict[training.Trainer, concurrent.futures.Future] = {}
+        shapes = {}
+        for condition in chosen:
+            for run in loaded:
+                trainer = run.under(condition)
+                if (run.label, condition.name) in done or trainer in programs:
+                    continue
+                if run.label not in shapes:
+                    shapes[run.label] = abstract_agents(run.trainer)
+                programs[trainer] = pool.submit(
+                    compile_program, trainer, shapes[run.label], episodes, seed, compiler_options
+                )
+        print(f"robustness: compiling {len(programs)} programs ({threads} at a time)", flush=True)
+        for run in loaded:
+            todo = [c for c in chosen if (run.label, c.name) not in done]
+            if wait_s is not None:
+                _wait_for(run.directory / EXIT_FILE, run.directory, wait_s, EXIT_FILE)
+                status = (run.directory / EXIT_FILE).read_text().strip()
+                if status != "0":
+                    raise RuntimeError(f"{run.directory}: train.py exited with status {status}")
+            record = training_record(run)
+            if record is not None and (run.label, "training") not in done:
+                append(out, record)
+            if not todo:
+                continue
+            start = time.perf_counter()
+            config = checkpoint.load_config(run.checkpoints)
+            state, step = runs.restore_run(run.checkpoints, run.trainer, config)
+            agents = state.agent
+            del state  # the replay buffers: most of a pixel run's checkpoint
+            print(f"robustness: {run.label}: restored epoch {step} in "
+                  f"{time.perf_counter() - start:.1f} s", flush=True)  # fmt: skip
+            for condition in todo:
+                trainer = run.under(condition)
+                compiled, compile_s = programs[trainer].result()
+                tick = time.perf_counter()
+                result = jax.device_get(compiled(agents))
+                run_s = time.perf_counter() - tick
+                cfg = run.trainer.config
+                record = {
+                    "record": "eval",
+                    "run": run.label,
+                    "path": str(run.directory.absolute()),
+                    "trained": dataclasses.asdict(run.trainer.env_config.randomize),
+                    "condition": condition.name,
+                    "part": condition.part,
+                    "scale": condition.scale,
+                    "ranges": dataclasses.asdict(trainer.env_config.randomize),
+                    "episodes": episodes,
+                    "eval_seed": seed,
+                    "checkpoint_step": step,
+                    "seeds": list(range(cfg.seed, cfg.seed + cfg.seeds)),
+                    "success_rate": np.asarray(result["eval/success_rate"]).tolist(),
+                    "final_distance": np.asarray(result["eval/final_distance"]).tolist(),
+                    "compile_s": round(compile_s, 2),
+                    "run_s": round(run_s, 2),
+                    "device": device,
+                    "render_backend": trainer.env_config.render_backend,
+                }
+                append(out, record)
+                rates = np.asarray(record["success_rate"])
+                print(
+                    f"robustness: {run.label} | {condition.name}: {_spread(rates)} "
+                    f"(compile {compile_s:.1f} s, run {run_s:.1f} s)",
+                    flush=True,
+                )
+
+
+def _spread(rates: Sequence[float]) -> str:
+    """`91.0%`, or several seeds' mean and min-max: `91.0% (84.2-97.1)`."""
+    values = 100 * np.asarray(rates, np.float64)
+    if values.size == 1:
+        return f"{values[0]:.1f}%"
+    return f"{values.mean():.1f}% ({values.min():.1f}-{values.max():.1f})"
+
+
+def _episodes_text(to_target: Sequence[float | None]) -> str:
+    """Episodes to 95% over seeds: mean (min-max; seeds that reached it), or `no (0/N seeds)`."""
+    reached = [x for x in to_target if x is not None]
+    if not reached:
+        return f"no (0/{len(to_target)} seeds)"
+    return (
+        f"{np.mean(reached):,.0f} ({min(reached):,.0f}-{max(reached):,.0f}; "
+        f"{len(reached)}/{len(to_target)} seeds)"
+    )
+
+
+def report(records: Sequence[dict[str, Any]]) -> str:
+    """The Markdown table of the records: a row per condition, a column per run (mean and
+    min-max over its seeds; * where the condition is inside the run's training ranges), the
+    training curves' episodes to 95%, and issue 18's targets."""
+    evals = [r for r in records if r["record"] == "eval"]
+    labels = list(dict.fromkeys(r["run"] for r in records))
+    trained = {r["run"]: RandomizeConfig(**r["trained"]) for r in records}
+    curves = {r["run"]: r for r in records if r["record"] == "training"}
+    order = {(c.part, c.scale): i for i, c in enumerate(conditions())}
+    rows = sorted(
+        {(r["part"], r["scale"]) for r in evals}, key=lambda row: (order.get(row, len(order)), row)
+    )
+    cells = {(r["run"], r["part"], r["scale"]): r for r in evals}
+    episodes = sorted({r["episodes"] for r in evals})
+    lines = [
+        f"Greedy success on {' / '.join(map(str, episodes))} episodes per seed, the same "
+        "episodes (initial poses and balls) in every row; mean over seeds (min-max). * marks a "
+        "condition inside the run's own training ranges.",
+        "",
+        "| condition | scale | " + " | ".join(labels) + " |",
+        "|---|---:|" + "---:|" * len(labels),
+    ]
+    for part, scale in rows:
+        row = []
+        for label in labels:
+            r = cells.get((label, part, scale))
+            inside = r is not None and within(RandomizeConfig(**r["ranges"]), trained[label])
+            row.append("" if r is None else _spread(r["success_rate"]) + (" *" if inside else ""))
+        lines.append(f"| {part} | {scale:g}x | " + " | ".join(row) + " |")
+    if curves:
+        row = [_episodes_text(curves[x]["episodes_to_95"]) if x in curves else "" for x in labels]
+        lines.append("| episodes to 95% (training success) | | " + " | ".join(row) + " |")
+    lines += ["", *_targets(labels, evals, trained, curves)]
+    devices = sorted({r["device"] for r in evals})
+    if devices:
+        lines.append(f"Evaluated on {', '.join(devices)}.")
+    return "\n".join(lines).rstrip() + "\n"
+
+
+def _targets(labels, evals, trained, curves) -> list[str]:
+    """Issue 18's targets, one line each for every randomised-trained run: its lowest success
+    inside its training ranges (>= 90%), its episodes to 95% over the clean-trained run's
+    (<= 1.5x)."""
+    clean = next((label for label in labels if not trained[label].enabled), None)
+    lines = []
+    for label in [x for x in labels if trained[x].enabled]:
+        inside = [
+            r
+            for r in evals
+            if r["run"] == label and within(RandomizeConfig(**r["ranges"]), trained[label])
+        ]
+        if inside:
+            worst = min(inside, key=lambda r: np.mean(r["success_rate"]))
+            rate = float(np.mean(worst["success_rate"]))
+            lines.append(
+                f"- {label}: lowest mean success inside its training ranges {rate:.1%} "
+                f"({worst['condition']}); target >= 90%: {'met' if rate >= 0.9 else 'not met'}."
+            )
+        if label in curves and clean in curves:
+            mine, theirs = curves[label]["episodes_to_95"], curves[clean]["episodes_to_95"]
+            if None in mine or None in theirs:
+                lines.append(f"- {label}: not every seed of it and {clean} reached 95%.")
+                continue
+            ratio = np.mean(mine) / np.mean(theirs)
+            lines.append(
+                f"- {label}: episodes to 95% {np.mean(mine):,.0f} against {clean}'s "
+                f"{np.mean(theirs):,.0f}: {ratio:.2f}x; target <= 1.5x: "
+                f"{'met' if ratio <= 1.5 else 'not met'} (its training success was counted on "
+                "its randomised training scenes, not on the clean one)."
+            )
+    return [*lines, ""] if lines else []
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("runs", nargs="*", help="[LABEL=]DIR: train.py run directories")
+    parser.add_argument("--out", type=Path, default=Path("runs/robustness.jsonl"))
+    parser.add_argument("--report", type=Path, nargs="+", help="only print the table of these")
+    parser.add_argument("--episodes", type=int, default=1000, help="per seed and condition")
+    parser.add_argument("--seed", type=int, default=evaluation.EVAL_SEED, help="of the episodes")
+    parser.add_argument("--conditions", nargs="+", help="names, e.g. clean light 'all x1.5'")
+    parser.add_argument("--wide", type=float, default=WIDE, help="the wider ranges' scale")
+    parser.add_argument("--compile-threads", type=int, default=2)
+    parser.add_argument(
+        "--wait", type=float, metavar="SECONDS",
+        help=f"wait up to this long for each run's config.json and {EXIT_FILE}",
+    )  # fmt: skip
+    parser.add_argument("--markdown", type=Path, help="also write the table to this file")
+    parser.add_argument("--no-compile-cache", action="store_true")
+    args = parser.parse_args(argv)
+    try:
+        if args.report:
+            paths = args.report
+        else:
+            if not args.runs:
+                raise ValueError("name the runs to evaluate, or --report FILE... to print a table")
+            if args.episodes < 1 or args.compile_threads < 1:
+                raise ValueError("--episodes and --compile-threads must be >= 1")
+            chosen = pick(args.conditions, args.wide) if args.conditions else conditions(args.wide)
+            if not args.no_compile_cache:
+                compilation.enable_cache()
+            evaluate_runs(
+                args.runs, chosen, args.out, args.episodes, args.seed, args.compile_threads,
+                args.wait,
+            )  # fmt: skip
+            paths = [args.out]
+    except (ValueError, RuntimeError, checkpoint.CheckpointError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    table = report(read_records(paths))
+    print(table)
+    if args.markdown:
+        args.markdown.write_text(table)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
