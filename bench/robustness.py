@@ -267,11 +267,9 @@ def evaluate_runs(
     seed: int,
     threads: int = 2,
     wait_s: float | None = None,
-    compiler_options: dict[str, Any] | None = None,
 ) -> None:
     """Score every run of `specs` under every condition of `chosen`, appending to `out` (the
-    arguments are `main`'s flags; `compiler_options` go to XLA, e.g. a lower optimisation level
-    for quicker CPU tests)."""
+    arguments are `main`'s flags)."""
     done = done_pairs(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     device = jax.devices()[0].device_kind
@@ -291,7 +289,7 @@ def evaluate_runs(
                 if run.label not in shapes:
                     shapes[run.label] = abstract_agents(run.trainer)
                 programs[trainer] = pool.submit(
-                    compile_program, trainer, shapes[run.label], episodes, seed, compiler_options
+                    compile_program, trainer, shapes[run.label], episodes, seed
                 )
         print(f"robustness: compiling {len(programs)} programs ({threads} at a time)", flush=True)
         for run in loaded:

@@ -1,0 +1,67 @@
+#!/usr/bin/env bash
+# Issue 18 on one GPU, one device call per step (each under 10 minutes; docs/RANDOMIZE.md):
+#   bash bench/gpu_robustness.sh clean       # the card's curl, 3 seeds, then its robustness rows
+#   bash bench/gpu_robustness.sh random      # the same trained with --randomize default
+#   bash bench/gpu_robustness.sh throughput  # Pallas (Triton) vs JAX frames under randomisation,
+#                                            # and env steps/s randomised against clean
+# A run's checkpoint (3 seeds x 2.5 GB of replay) cannot come back and each call starts on a bare
+# machine, so each training call also scores its run: bench/robustness.py starts beside train.py,
+# compiles every condition's program while it trains (once its config.json is written, after its
+# init), and restores the checkpoint once train.py has exited. Into $OUT as they come:
+# robustness_<name>.jsonl (a line per condition as it finishes), <name>.csv (the training curve),
+# robustness_<name>.md and logs.txt (log tails). Then, on this side:
+#   python bench/robustness.py --report runs/gpu/robustness_clean.jsonl runs/gpu/robustness_random.jsonl
+# Needs the project's wheels in .whl/ (bench/gpu_setup.sh). EPISODES: per seed and condition.
+source bench/gpu_setup.sh
+CARD=(--pipeline curl --num-envs 64)  # the card's command
+EPISODES=${EPISODES:-1000}
+
+stamp() { echo "$(date +%T) $*" | tee -a "$OUT/logs.txt"; }
+
+robustness_run() {  # name, more train.py flags
+  local name=$1 run=/tmp/r/$1
+  shift
+  rm -rf "$run"
+  stamp "$name: train.py ${CARD[*]} --seeds 3 $*, and bench/robustness.py beside it"
+  # Two processes on the GPU: XLA's default share of 75% each would not fit both.
+  (
+    XLA_PYTHON_CLIENT_MEM_FRACTION=0.55 timeout 440 python3 train.py "${CARD[@]}" --seeds 3 "$@" \
+      --checkpoint-every 0 --eval-episodes 0 --logdir "$run" > "/tmp/r/$name.log" 2>&1
+    status=$?
+    mkdir -p "$run"
+    [ -f "$run/metrics.csv" ] && cp "$run/metrics.csv" "$OUT/$name.csv"
+    echo "$status" > "$run/train.exit"
+    stamp "$name: train.py exited with status $status"
+  ) &
+  XLA_PYTHON_CLIENT_MEM_FRACTION=0.35 timeout 550 python3 bench/robustness.py "$run" \
+    --wait 500 --episodes "$EPISODES" --compile-threads 6 --out "$OUT/robustness_$name.jsonl" \
+    --markdown "$OUT/robustness_$name.md" > "/tmp/r/${name}_eval.log" 2>&1
+  stamp "$name: bench/robustness.py exited with status $?"
+  wait
+  keep_log "$name" 8
+  keep_log "${name}_eval" 70
+}
+
+case "${1:-}" in
+  clean)
+    robustness_run clean
+    ;;
+  random)
+    robustness_run random --randomize default
+    ;;
+  throughput)
+    stamp "render_only: Pallas against the JAX caster, clean and under the distractor preset"
+    timeout 200 python3 bench/render_only.py --num-envs 256 --backends jax pallas \
+      --randomize distractor --steps 5 --repeats 3 --no-kernel-only > /tmp/r/render_only.log 2>&1
+    keep_log render_only 20
+    stamp "env_throughput: --randomize default"
+    timeout 340 python3 bench/env_throughput.py --num-envs 1024 8192 --randomize default \
+      > /tmp/r/env_throughput.log 2>&1
+    keep_log env_throughput 20
+    stamp "done"
+    ;;
+  *)
+    echo "usage: bash bench/gpu_robustness.sh clean|random|throughput" >&2
+    exit 2
+    ;;
+esac
