@@ -25,7 +25,7 @@ robustness_run() {  # name, more train.py flags
   stamp "$name: train.py ${CARD[*]} --seeds 3 $*, and bench/robustness.py beside it"
   # Two processes on the GPU: XLA's default share of 75% each would not fit both.
   (
-    XLA_PYTHON_CLIENT_MEM_FRACTION=0.55 timeout 440 python3 train.py "${CARD[@]}" --seeds 3 "$@" \
+    XLA_PYTHON_CLIENT_MEM_FRACTION=0.55 timeout 460 python3 train.py "${CARD[@]}" --seeds 3 "$@" \
       --checkpoint-every 0 --eval-episodes 0 --logdir "$run" > "/tmp/r/$name.log" 2>&1
     status=$?
     mkdir -p "$run"
@@ -33,8 +33,8 @@ robustness_run() {  # name, more train.py flags
     echo "$status" > "$run/train.exit"
     stamp "$name: train.py exited with status $status"
   ) &
-  XLA_PYTHON_CLIENT_MEM_FRACTION=0.35 timeout 550 python3 bench/robustness.py "$run" \
-    --wait 500 --episodes "$EPISODES" --compile-threads 6 --out "$OUT/robustness_$name.jsonl" \
+  XLA_PYTHON_CLIENT_MEM_FRACTION=0.35 timeout 555 python3 bench/robustness.py "$run" \
+    --wait 520 --episodes "$EPISODES" --compile-threads 6 --out "$OUT/robustness_$name.jsonl" \
     --markdown "$OUT/robustness_$name.md" > "/tmp/r/${name}_eval.log" 2>&1
   stamp "$name: bench/robustness.py exited with status $?"
   wait

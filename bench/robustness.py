@@ -8,7 +8,7 @@ and wider.
 
 A run is a `train.py` run directory (or its `checkpoints/` folder), `LABEL=DIR` to name its
 column (default: `clean-trained`, or the preset it was trained with, e.g. `default-trained`).
-The conditions (`CONDITIONS`): `clean`; each part of `randomize.GROUPS` alone at the `default`
+The conditions (`conditions()`): `clean`; each part of `randomize.GROUPS` alone at the `default`
 preset's ranges (the distractor, which `default` leaves out, at the `distractor` preset's), and
 the same at `--wide` (1.5) times them; `all` (the `default` preset) at 1x and `--wide`. Every
 condition plays the same episodes (`--seed`: the same initial poses and balls), `--episodes` of
