@@ -154,11 +154,7 @@ def load_run(spec: str, wait_s: float | None = None) -> Run:
         config = json.loads(saved.read_text())
     else:
         config = checkpoint.load_config(checkpoint.checkpoint_dir(directory))
-    trainer = runs.trainer_from_json(config, directory)
-    if trainer.env_config.render_backend == "pallas" and jax.default_backend() != "gpu":
-        # Trained on a GPU: the JAX caster draws the same frames here.
-        env_config = dataclasses.replace(trainer.env_config, render_backend="jax")
-        trainer = dataclasses.replace(trainer, env_config=env_config)
+    trainer = runs.on_this_backend(runs.trainer_from_json(config, directory))
     trained = trainer.env_config.randomize
     default = "clean-trained" if not trained.enabled else f"{preset_name(trained)}-trained"
     return Run(label or default, directory, trainer)
@@ -180,14 +176,8 @@ def _wait_for(path: Path, directory: Path, wait_s: float, what: str) -> None:
 
 
 def make_program(trainer: training.Trainer, episodes: int, seed: int):
-    """`jit(agents) -> {eval/success_rate, eval/final_distance}`, one value per seed: each
-    seed's greedy policy on the same `episodes` episodes of key `seed` (as `train.py eval`)."""
-    key = jax.random.key(seed)
-
-    def one(agent):
-        return evaluation.evaluate_agent(trainer, agent, episodes, key)
-
-    return jax.jit(training.over_seeds(one, trainer.config.seeds, trainer.seeds_batched))
+    """`evaluation.greedy_program` on the episodes of key `seed` (as `train.py eval`)."""
+    return evaluation.greedy_program(trainer, episodes, jax.random.key(seed))
 
 
 def compile_program(
@@ -221,12 +211,7 @@ def training_record(run: Run) -> dict[str, Any] | None:
     rates = table1.seed_curves(columns, table1.SUCCESS)
     epochs = np.isfinite(counts[:, 0])  # the greedy evaluation's row has no episode count
     counts, rates = counts[epochs], rates[epochs]
-    window = run.trainer.config.success_window
-    reached = (rates >= table1.TARGET) & (counts >= window)
-    to_target = [
-        float(counts[np.argmax(reached[:, k]), k]) if reached[:, k].any() else None
-        for k in range(rates.shape[1])
-    ]
+    to_target = table1.episodes_to_target(counts, rates, run.trainer.config.success_window)
     return {
         "record": "training",
         "run": run.label,

@@ -45,10 +45,7 @@ def evaluate(args: EvalArgs) -> None:
     if args.compile_cache:
         compilation.enable_cache()
     ckpt_dir, config, trainer = read_run(args.checkpoint, args.step)
-    if trainer.env_config.render_backend == "pallas" and jax.default_backend() != "gpu":
-        # Trained on a GPU: the JAX caster draws the same frames here.
-        env_config = dataclasses.replace(trainer.env_config, render_backend="jax")
-        trainer = dataclasses.replace(trainer, env_config=env_config)
+    trainer = runs.on_this_backend(trainer)
     # Checked now, used after the restore (the saved env states hold the run's own draws).
     evaluated = dataclasses.replace(trainer, env_config=eval_env_config(args, trainer.env_config))
     state, step = runs.restore_run(ckpt_dir, trainer, config, args.step)

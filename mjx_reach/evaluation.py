@@ -145,8 +145,17 @@ def greedy_evaluation(
     on the same episodes; compiled with the agents as an argument (not constants baked into the
     program). Host arrays, one value per seed."""
 
+    run = greedy_program(trainer, episodes, key)
+    return {k: np.asarray(v) for k, v in jax.device_get(run(agents)).items()}
+
+
+def greedy_program(
+    trainer: training.Trainer, episodes: int, key: jax.Array
+) -> Callable[[sac.SACState], dict[str, jax.Array]]:
+    """`jit(agents) -> {eval/success_rate, eval/final_distance}`, one value per seed, of
+    `greedy_evaluation` (not yet compiled: `.lower(shapes).compile()` compiles it ahead)."""
+
     def one(agent: sac.SACState) -> dict[str, jax.Array]:
         return evaluate_agent(trainer, agent, episodes, key)
 
-    run = jax.jit(training.over_seeds(one, trainer.config.seeds, trainer.seeds_batched))
-    return {k: np.asarray(v) for k, v in jax.device_get(run(agents)).items()}
+    return jax.jit(training.over_seeds(one, trainer.config.seeds, trainer.seeds_batched))

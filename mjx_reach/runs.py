@@ -110,6 +110,15 @@ def demo_fraction(reward: str, given: float | None = None) -> float:
     return SPARSE_DEMO_FRACTION if reward == "sparse" else training.TrainConfig.demo_fraction
 
 
+def on_this_backend(trainer: training.Trainer) -> training.Trainer:
+    """`trainer` as this machine runs it: a run trained with the Pallas (Triton) kernel draws
+    with the JAX caster off a GPU, the same frames."""
+    if trainer.env_config.render_backend != "pallas" or jax.default_backend() == "gpu":
+        return trainer
+    env_config = dataclasses.replace(trainer.env_config, render_backend="jax")
+    return dataclasses.replace(trainer, env_config=env_config)
+
+
 def resolve_backend(name: str) -> str:
     """`auto`: the Pallas (Triton) kernel on a GPU, else the JAX caster; both draw the same."""
     if name == "auto":

@@ -240,6 +240,16 @@ def seed_curves(columns: dict[str, np.ndarray], key: str) -> np.ndarray:
     return columns[key][:, None] if per_seed is None else per_seed
 
 
+def episodes_to_target(counts: np.ndarray, rates: np.ndarray, window: int) -> list[float | None]:
+    """Per seed, the episodes of the first epoch at >= `TARGET` success with a full `window`
+    of episodes behind it; None where no epoch is. `counts`, `rates`: (epochs, seeds)."""
+    reached = (rates >= TARGET) & (counts >= window)
+    return [
+        float(counts[np.argmax(reached[:, k]), k]) if reached[:, k].any() else None
+        for k in range(rates.shape[1])
+    ]
+
+
 def cell_result(cell_dir: Path, episodes: int, wall_s: float) -> dict:
     """Per-seed success at 1/3, 2/3 and all of `episodes`, episodes to 95%, greedy evaluation,
     wall clock and card of a finished cell."""
@@ -251,12 +261,7 @@ def cell_result(cell_dir: Path, episodes: int, wall_s: float) -> dict:
         row = np.argmax(counts >= milestone - 1e-9, axis=0)
         at.append(rates[row, np.arange(rates.shape[1])].tolist())
     # A full window of 1,000 episodes (or the run's own, when shorter) before a rate counts.
-    window = min(1000, episodes)
-    reached = (rates >= TARGET) & (counts >= window)
-    to_target = [
-        float(counts[np.argmax(reached[:, k]), k]) if reached[:, k].any() else None
-        for k in range(rates.shape[1])
-    ]
+    to_target = episodes_to_target(counts, rates, min(1000, episodes))
     greedy = columns.get("eval/success_rate")
     log = (cell_dir / "train.log").read_text() if (cell_dir / "train.log").exists() else ""
     card = re.findall(r"on \d+ x \w+ \(([^)]*)\)", log)
