@@ -88,6 +88,14 @@ def detector_pipeline(name: str, mode: str, key: str, demo_aim: str = "ball") ->
     )
 
 
+IMAGE = Pipeline(
+    name="image",
+    obs_keys=("joints", "pixels"),
+    render=True,
+    make_encoder=make_image_encoder,
+    share_encoder=True,
+)
+
 PIPELINES: dict[str, Pipeline] = {
     "state": Pipeline(
         name="state",
@@ -95,21 +103,8 @@ PIPELINES: dict[str, Pipeline] = {
         render=False,
         make_encoder=lambda: networks.ConcatEncoder(keys=networks.STATE_KEYS),
     ),
-    "image": Pipeline(
-        name="image",
-        obs_keys=("joints", "pixels"),
-        render=True,
-        make_encoder=make_image_encoder,
-        share_encoder=True,
-    ),
-    "image-aug": Pipeline(
-        name="image-aug",
-        obs_keys=("joints", "pixels"),
-        render=True,
-        make_encoder=make_image_encoder,
-        share_encoder=True,
-        shift=4,  # DrQ's +-4 px, CurlConfig's default pad
-    ),
+    "image": IMAGE,
+    "image-aug": dataclasses.replace(IMAGE, name="image-aug", shift=4),  # DrQ's +-4 px
     "curl": Pipeline(
         name="curl",
         obs_keys=("joints", "pixels"),
