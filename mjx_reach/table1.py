@@ -168,12 +168,20 @@ def run_table(args: Table1Args) -> None:
     done = [c for c in cells if c not in todo]
     if done and todo:
         print(f"table1: {len(done)} cells already finished ({', '.join(done)}), {len(todo)} to run")
-    detector = args.detector
+    # The cells that need no detector run while the shared one trains.
+    todo.sort(key=lambda c: row_of(c).detector)
+    detector, training = args.detector, None
     if detector is None and any(row_of(c).detector for c in todo):
-        detector = _shared_detector(args)
+        detector, training = _shared_detector(args)
     running: list[tuple[str, subprocess.Popen, float]] = []
     while todo or running:
+        if training is not None and training.poll() is not None:
+            if training.returncode != 0:
+                raise RuntimeError(f"table1: the shared detector's training failed: {detector}.log")
+            training = None
         while todo and len(running) < args.parallel:
+            if row_of(todo[0]).detector and training is not None:
+                break
             cell = todo.pop(0)
             running.append((cell, _start(cell, args, detector), time.perf_counter()))
         time.sleep(0.5)
@@ -197,16 +205,21 @@ def run_table(args: Table1Args) -> None:
     write_report(args)
 
 
-def _shared_detector(args: Table1Args) -> Path:
-    path = args.out / "detector"
+def _shared_detector(args: Table1Args) -> tuple[Path, subprocess.Popen | None]:
+    """The shared detector's path, and its training process where it is not trained yet."""
+    path = (args.out / "detector").absolute()
     if (path / "eval.json").exists():  # written once training and its report are done
-        return path.absolute()
-    print(f"table1: training the shared detector into {path}")
+        return path, None
+    print(f"table1: training the shared detector into {path} (log: {path}.log)")
     command = [
         sys.executable, "-m", "mjx_reach.detector", "train", "--out", str(path), "--overwrite",
+        *shlex.split(args.detector_flags),
     ]  # fmt: skip
-    subprocess.run([*command, *shlex.split(args.detector_flags)], check=True, cwd=ROOT)
-    return path.absolute()
+    env = dict(os.environ)
+    if args.parallel > 1:  # it shares the device with the cells that need no detector
+        env["XLA_PYTHON_CLIENT_MEM_FRACTION"] = f"{0.9 / (args.parallel + 1):.2f}"
+    log = open(f"{path}.log", "w")  # noqa: SIM115 (the child holds it; closed with it)
+    return path, subprocess.Popen(command, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=env)
 
 
 def _start(cell: str, args: Table1Args, detector: Path | None) -> subprocess.Popen:
