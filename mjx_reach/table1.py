@@ -125,7 +125,8 @@ class Table1Args:
     figure: Path = Path("docs/table1.png")
     """The figure to write (a panel per row, seeds shaded)."""
     parallel: int = 1
-    """Cells run at once, sharing the device (each gets 1/parallel of a GPU's memory)."""
+    """Cells run at once, sharing the device (each takes the GPU memory it uses, not XLA's
+    default 75%: a state cell needs about 2 GB, a frame cell about 5 GB per seed)."""
     report_only: bool = False
     """Run nothing: rewrite the table and figure from the finished cells."""
 
@@ -215,11 +216,17 @@ def _shared_detector(args: Table1Args) -> tuple[Path, subprocess.Popen | None]:
         sys.executable, "-m", "mjx_reach.detector", "train", "--out", str(path), "--overwrite",
         *shlex.split(args.detector_flags),
     ]  # fmt: skip
-    env = dict(os.environ)
-    if args.parallel > 1:  # it shares the device with the cells that need no detector
-        env["XLA_PYTHON_CLIENT_MEM_FRACTION"] = f"{0.9 / (args.parallel + 1):.2f}"
     log = open(f"{path}.log", "w")  # noqa: SIM115 (the child holds it; closed with it)
-    return path, subprocess.Popen(command, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=env)
+    return path, subprocess.Popen(
+        command, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=_child_env()
+    )
+
+
+def _child_env() -> dict[str, str]:
+    """A child's environment. XLA takes 75% of a GPU at start-up by default; the children may
+    share it (`--parallel`, the detector's training beside the cells) in unequal shares, so each
+    allocates what it uses."""
+    return {**os.environ, "XLA_PYTHON_CLIENT_PREALLOCATE": "false"}
 
 
 def _start(cell: str, args: Table1Args, detector: Path | None) -> subprocess.Popen:
@@ -237,13 +244,10 @@ def _start(cell: str, args: Table1Args, detector: Path | None) -> subprocess.Pop
         print(f"table1: {cell}: {' '.join(command)}")
     cell_dir.mkdir(parents=True, exist_ok=True)
     (cell_dir / "command.txt").write_text(" ".join(command) + "\n")
-    env = dict(os.environ)
-    if args.parallel > 1:  # XLA takes 75% of a GPU by default: share it
-        env["XLA_PYTHON_CLIENT_MEM_FRACTION"] = f"{0.9 / args.parallel:.2f}"
     log = open(cell_dir / "train.log", "a")  # noqa: SIM115 (the child holds it; closed with it)
     return subprocess.Popen(
         [sys.executable, str(TRAIN_PY), *argv], cwd=ROOT, stdout=log, stderr=subprocess.STDOUT,
-        env=env,
+        env=_child_env(),
     )  # fmt: skip
 
 
