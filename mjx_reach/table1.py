@@ -125,8 +125,8 @@ class Table1Args:
     figure: Path = Path("docs/table1.png")
     """The figure to write (a panel per row, seeds shaded)."""
     parallel: int = 1
-    """Cells run at once, sharing the device (each takes the GPU memory it uses, not XLA's
-    default 75%: a state cell needs about 2 GB, a frame cell about 5 GB per seed)."""
+    """Cells run at once, sharing the device (each allocates what it uses, not XLA's default 75%:
+    the 3-seed state run peaked at 1.8 GB, the one-seed curl run at 5.1 GB; docs/PERFORMANCE.md)."""
     report_only: bool = False
     """Run nothing: rewrite the table and figure from the finished cells."""
 
