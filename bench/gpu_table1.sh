@@ -4,24 +4,28 @@
 #   PARALLEL=4 bash bench/gpu_table1.sh curl curl+demos image image+demos
 #   bash bench/gpu_table1.sh boxes boxes+demos pixel pixel+demos   # trains the shared detector first
 # Carry .whl and runs/table1: the cells finished by earlier calls. Each call's $OUT/table1.tgz
-# holds every finished cell's small files (result.json, command.txt, train.log, run/metrics.csv;
-# never checkpoints), rewritten every 20 s, so a call cut short keeps the cells it finished:
+# holds every cell's small files (result.json once finished, command.txt, train.log,
+# run/metrics.csv; never checkpoints), rewritten every 20 s, so a call cut short keeps the cells
+# it finished and the curves of those it did not:
 # unpack it here (`tar -xzf /work/.device/N/table1.tgz`) before the next call and
 # `python -m mjx_reach.table1 --report-only` rewrites the table from them. A cell cut short starts
 # over on the next call (its checkpoints stay on the machine). The device returns at most 8 files.
 source bench/gpu_setup.sh
 OUT_DIR=runs/table1
 
-pack() {  # the finished cells' small files, and the table, into $OUT
+pack() {  # the cells' small files (an unfinished cell's curve so far too), and the table
   local files=()
   for cell in "$OUT_DIR"/*/; do
     cell=${cell%/}
-    [ -f "$cell/result.json" ] || continue
-    files+=("$cell/result.json" "$cell/command.txt" "$cell/train.log" "$cell/run/metrics.csv")
+    for f in result.json command.txt train.log run/metrics.csv; do
+      [ -f "$cell/$f" ] && files+=("$cell/$f")
+    done
   done
   [ ${#files[@]} -gt 0 ] || return 0
   tar -czf "$OUT/table1.tgz.part" "${files[@]}" && mv "$OUT/table1.tgz.part" "$OUT/table1.tgz"
   cp docs/TABLE1.md docs/table1.png "$OUT/" 2>/dev/null || true
+  # Not inside the tgz: unpacked without its checkpoints, it would pass for a trained detector.
+  cp "$OUT_DIR/detector/eval.json" "$OUT/detector_eval.json" 2>/dev/null || true
 }
 
 (while sleep 20; do pack; done) &
