@@ -58,8 +58,8 @@ def run(ready: launch.Launch, args: cli.TrainArgs, devices: int) -> None:
         f"run directory {logdir}"
     )
     start = time.perf_counter()
-    # Where the time goes: compiling (or loading from the cache), recording demos (the rest of
-    # init), learning (the rest of the epochs).
+    # Where the time goes: compiling (or loading from the cache), recording demos (the first
+    # epochs' share of steps that do, `training.DemoPhase`), learning (the rest of the epochs).
     compiled_at_start = compilation.compile_stats()
     demos_s = learning_s = 0.0
     if args.resume:
@@ -75,11 +75,11 @@ def run(ready: launch.Launch, args: cli.TrainArgs, devices: int) -> None:
         print(f"resumed from epoch {epoch}: {done} episodes done")
     else:
         if cfg.demos:
-            print(f"recording {cfg.demo_envs} expert demos ...")
+            print(
+                f"recording {cfg.demo_envs} expert demos in the first {trainer.demo_steps:,} "
+                "env steps ..."
+            )
         state = ready.init()
-        demos_s = (
-            time.perf_counter() - start - (compilation.compile_stats() - compiled_at_start).seconds
-        )
         epoch = 0
     config_json = ready.config_json()
     (logdir / "config.json").write_text(json.dumps(config_json, indent=2))
@@ -100,10 +100,12 @@ def run(ready: launch.Launch, args: cli.TrainArgs, devices: int) -> None:
             per_seed = {k: np.asarray(v) for k, v in jax.device_get(per_seed).items()}
             compiled = compilation.compile_stats()
             seconds = time.perf_counter() - tick - (compiled - compiled_before).seconds
-            learning_s += seconds
             epoch += 1
             launch.check_finite(per_seed, epoch, saver)
             metrics = logs.seed_summary(per_seed)
+            recording = float(metrics.get("train/recording_demos", 0.0))
+            demos_s += seconds * recording
+            learning_s += seconds * (1.0 - recording)
             # Throughput of all seeds together.
             steps = cfg.steps_per_epoch * cfg.num_envs * cfg.seeds
             metrics["perf/env_steps_per_s"] = steps / seconds

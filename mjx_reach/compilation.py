@@ -1,6 +1,6 @@
 """JAX's persistent compilation cache, and where a run's compile time goes.
 
-Compiling the init (demo recording included) and the epoch is most of a short run
+Compiling the init and the epoch (which records the demos too) is most of a short run
 (docs/PERFORMANCE.md). JAX can keep compiled executables on disk, keyed by
 the program, its shapes, the XLA flags, the JAX version and the device, so a second run of the
 same configuration loads them instead of compiling. `enable_cache` turns that on (train.py does,

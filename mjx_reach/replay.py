@@ -16,8 +16,9 @@ are neither terminal nor boundaries of the slot before them, so the critic boots
 
 Demos (RLPD, Ball et al. 2023): keep them in a second buffer of the same layout and draw a fixed
 fraction of every batch from it (`sample_mixed`), or write them into the main buffer before
-training (`add_trajectories`, the paper's "demos in the agent's buffer"); `steps_from_trajectory`
-turns recorded rows (`expert.Trajectory`) into slots.
+training (the paper's "demos in the agent's buffer"). A run's epoch writes them slot by slot
+(`add` with `write`, `training.DemoPhase`); `add_trajectories` writes a recorded rollout
+(`expert.Trajectory`, made slots by `steps_from_trajectory`) at once, in the same layout.
 
 Why not flashbax (0.1.3 runs on this JAX): its flat buffer has the same per-env time layout, a
 batched add and no frame duplication, but it samples every adjacent pair, auto-reset pairs
@@ -156,20 +157,26 @@ def _check_leaves(buffer: ReplayBuffer, steps: Step, lead: int) -> None:
     jax.tree.map(check, buffer.data, steps)
 
 
-def add(buffer: ReplayBuffer, step: Step) -> ReplayBuffer:
-    """Write one time slot for all envs (leaves `(E, ...)`), overwriting the oldest when full."""
+def add(buffer: ReplayBuffer, step: Step, write: bool | jax.Array = True) -> ReplayBuffer:
+    """Write one time slot for all envs (leaves `(E, ...)`), overwriting the oldest when full.
+
+    `write` may be a traced bool: where it is False the buffer is left as it was (its next slot
+    is rewritten with what it held, so one program serves both without copying the buffer).
+    """
     _check_leaves(buffer, step, lead=1)
-    data = jax.tree.map(
-        lambda stored, new: jax.lax.dynamic_update_index_in_dim(
-            stored, jnp.asarray(new, stored.dtype), buffer.ptr, axis=0
-        ),
-        buffer.data,
-        step,
-    )
+
+    def put(stored: jax.Array, new: jax.Array) -> jax.Array:
+        new = jnp.asarray(new, stored.dtype)
+        if write is not True:
+            old = jax.lax.dynamic_index_in_dim(stored, buffer.ptr, axis=0, keepdims=False)
+            new = jnp.where(write, new, old)
+        return jax.lax.dynamic_update_index_in_dim(stored, new, buffer.ptr, axis=0)
+
+    advance = 1 if write is True else jnp.asarray(write, jnp.int32)
     return buffer.replace(
-        data=data,
-        ptr=(buffer.ptr + 1) % buffer.max_steps,
-        size=jnp.minimum(buffer.size + 1, buffer.max_steps),
+        data=jax.tree.map(put, buffer.data, step),
+        ptr=(buffer.ptr + advance) % buffer.max_steps,
+        size=jnp.minimum(buffer.size + advance, buffer.max_steps),
     )
 
 

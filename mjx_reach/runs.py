@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import jax
+import jax.numpy as jnp
 
 from mjx_reach import checkpoint, curl, sac, sharding, training
 from mjx_reach.detector.model import Detector
@@ -25,11 +26,15 @@ from mjx_reach.detector.saved import save_detector
 from mjx_reach.env import EnvConfig
 from mjx_reach.pipelines import get_pipeline
 
-CONFIG_VERSION = 3
-"""3: the saved state has a leading seed axis (`TrainConfig.seeds`); 2: the state pipeline
-observes the tip (its nets take 12 inputs, not 9)."""
+CONFIG_VERSION = 4
+"""4: a run with demos saves its demo phase (`training.DemoPhase`); 3: the saved state has a
+leading seed axis (`TrainConfig.seeds`); 2: the state pipeline observes the tip (its nets take 12
+inputs, not 9)."""
 ONE_AGENT_VERSIONS = (2,)
 """Saved before the seed axis: one agent's state, read as a run of one seed."""
+INIT_DEMO_VERSIONS = (2, 3)
+"""Saved when the init recorded the demos: the state has no demo phase, read as one that is
+over."""
 PIXEL_BUFFER_SIZE = 100_000  # default replay capacity of the pipelines that store frames
 SPARSE_INIT_ALPHA = 0.01  # default initial temperature with a sparse reward
 BC_TARGET_ENTROPY = -18.0  # default entropy target with behaviour cloning: -3 per action dimension
@@ -142,8 +147,8 @@ def configs_to_json(trainer: training.Trainer) -> dict[str, Any]:
 def trainer_from_json(config: dict[str, Any], run_dir: Path) -> training.Trainer:
     """Rebuild the frozen configs of the run saved in `run_dir` (JSON lists back to tuples), and
     load its detector (a relative `detector` path is inside `run_dir`)."""
-    if config.get("version") not in (CONFIG_VERSION, *ONE_AGENT_VERSIONS):
-        readable = ", ".join(str(v) for v in (*ONE_AGENT_VERSIONS, CONFIG_VERSION))
+    if config.get("version") not in (CONFIG_VERSION, *INIT_DEMO_VERSIONS):
+        readable = ", ".join(str(v) for v in (*INIT_DEMO_VERSIONS, CONFIG_VERSION))
         raise checkpoint.CheckpointError(
             f"checkpoint config version {config.get('version')!r} is not one this mjx_reach "
             f"reads ({readable}): it was written by another version of mjx_reach; evaluate it "
@@ -187,18 +192,31 @@ def restore_run(
     Raises:
         CheckpointError: as `checkpoint.restore`.
     """
-    if config.get("version") in ONE_AGENT_VERSIONS:
-        abstract = checkpoint.abstract_state(jax.eval_shape(trainer.init, jax.random.key(0)))
-        state, _, step = checkpoint.restore(directory, abstract, step)
-        state = jax.tree.map(lambda x: x[None], state)
-        return (state if shardings is None else jax.device_put(state, shardings)), step
+    version = config.get("version")
     if shapes is None:
         shapes = jax.eval_shape(trainer.init_seeds, training.seed_keys(trainer.config))
-    abstract = checkpoint.abstract_state(shapes)
-    if shardings is not None:
-        abstract = sharding.with_shardings(abstract, shardings)
-    state, _, step = checkpoint.restore(directory, abstract, step)
-    return state, step
+    phase = shapes.demo_phase
+    if version in INIT_DEMO_VERSIONS:
+        shapes = shapes.replace(demo_phase=None)
+    if version in ONE_AGENT_VERSIONS:
+        abstract = checkpoint.abstract_state(jax.tree.map(lambda x: x[0], shapes))
+        state, _, step = checkpoint.restore(directory, abstract, step)
+        state = jax.tree.map(lambda x: x[None], state)
+    else:
+        abstract = checkpoint.abstract_state(shapes)
+        if shardings is not None:
+            abstract = sharding.with_shardings(abstract, shardings.replace(demo_phase=None))
+        state, _, step = checkpoint.restore(directory, abstract, step)
+    if version in INIT_DEMO_VERSIONS and phase is not None:
+        state = state.replace(demo_phase=_finished_demo_phase(trainer, phase))
+    return (state if shardings is None else jax.device_put(state, shardings)), step
+
+
+def _finished_demo_phase(trainer: training.Trainer, shapes: Any) -> training.DemoPhase:
+    """A demo phase of `shapes` that is over: a run saved when its init recorded the demos."""
+    keys = jax.random.split(jax.random.key(0), shapes.keys.shape)  # never read once it is over
+    step = jnp.full(shapes.step.shape, trainer.demo_steps, jnp.int32)
+    return training.DemoPhase(keys=keys, step=step)
 
 
 def load_detector(config: training.TrainConfig, base: Path = Path()) -> Detector | None:

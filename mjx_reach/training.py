@@ -8,9 +8,11 @@ a `(G, B)` sample (the curl pipeline interleaves each with a contrastive step on
 continue (env states, agent, buffers, PRNG key, episode statistics) lives in one `TrainState`
 pytree, so a checkpoint of it resumes exactly.
 
-Imitation (paper: "Imitation Learning"): `demos` expert episodes are recorded before training and
-either written into the replay buffer (`prefill`, the paper's way) or kept in their own buffer
-sampled at `demo_fraction` of every batch (`separate`, as RLPD does).
+Imitation (paper: "Imitation Learning"): `demos` expert episodes are recorded before the agent
+learns and either written into the replay buffer (`prefill`, the paper's way) or kept in their own
+buffer sampled at `demo_fraction` of every batch (`separate`, as RLPD does). The epoch records
+them itself, in the run's first steps (`DemoPhase`): the env step (physics, cameras, a detector)
+is then compiled once, in the epoch, instead of a second time in a rollout program of the init.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ import dataclasses
 import functools
 import math
 from collections.abc import Callable
-from typing import Literal, TypeVar
+from typing import Literal, NamedTuple, TypeVar
 
 import jax
 import jax.numpy as jnp
@@ -58,7 +60,8 @@ class TrainConfig:
     steps_per_epoch: int = 100
     """Env steps per jitted epoch; the host logs and checkpoints between epochs."""
     demos: int = 0
-    """Expert episodes recorded before training (rounded up to a multiple of `num_envs`)."""
+    """Expert episodes recorded before the agent learns (rounded up to a multiple of `num_envs`),
+    by the first epochs (`DemoPhase`)."""
     demo_mode: Literal["prefill", "separate"] = "prefill"
     """`prefill`: demos go into the replay buffer; `separate`: their own buffer, sampled at
     `demo_fraction` of every batch."""
@@ -105,8 +108,13 @@ class TrainConfig:
 
     @property
     def demo_envs(self) -> int:
-        """Envs of the demo rollout: `demos` rounded up to a multiple of `num_envs`."""
+        """Demo episodes recorded: `demos` rounded up to a multiple of `num_envs`."""
         return math.ceil(self.demos / self.num_envs) * self.num_envs
+
+    @property
+    def demo_rounds(self) -> int:
+        """Rounds of `num_envs` expert episodes the demo phase records."""
+        return self.demo_envs // self.num_envs
 
 
 def _named(field: str) -> str:
@@ -126,6 +134,26 @@ class EpisodeStats:
 
 
 @struct.dataclass
+class DemoPhase:
+    """The expert demonstrations a run records before its agent learns, by its epoch.
+
+    The phase is `Trainer.demo_steps` env steps of the run's own `num_envs` envs, in
+    `demo_rounds` rounds: a reset of every env to the round's keys, then `episode_length` steps
+    of the expert (`expert.expert_action`), whose transitions go into the demo buffer (the main
+    one with `prefill`) block after block, as `replay.add_trajectories` lays out the rollout of
+    all `demo_envs` envs at once (`expert.rollout` of the same key: env `j * num_envs + e` of it
+    is env `e` of round `j`). A last reset starts the training envs from their own keys, the
+    state `init` gives a run without demos. Meanwhile the agent, the PRNG key, the episode
+    statistics and `env_steps` stay as `init` made them.
+    """
+
+    keys: jax.Array
+    """(demo_rounds + 1, num_envs) reset keys: each round's envs, then the training envs'."""
+    step: jax.Array
+    """() int32, the phase's steps taken (`Trainer.demo_steps` once it is over)."""
+
+
+@struct.dataclass
 class TrainState:
     """Everything a run carries from epoch to epoch (and saves in a checkpoint)."""
 
@@ -138,6 +166,8 @@ class TrainState:
     env_steps: jax.Array  # () int32, env steps taken by each env
     aux: curl.CurlState | None = None
     """Learner state beside SAC's: CURL's key encoder, W and optimizer (curl pipeline only)."""
+    demo_phase: DemoPhase | None = None
+    """The demo recording (runs with `demos` only; over after `Trainer.demo_steps` steps)."""
 
 
 def _record(stats: EpisodeStats, ended: jax.Array, success: jax.Array, distance: jax.Array):
@@ -232,13 +262,33 @@ class Trainer:
         detector = None if self.config.true_boxes else self.detector
         return DetectorObsEnv(vec, self.pipeline.detector_mode, detector)
 
+    @property
+    def demo_steps(self) -> int:
+        """Env steps of the demo phase (`DemoPhase`): a reset and `episode_length` expert steps
+        per round, and the training envs' reset; 0 without demos."""
+        if not self.config.demos:
+            return 0
+        return self.config.demo_rounds * (self.env_config.episode_length + 1) + 1
+
     def init(self, key: jax.Array) -> TrainState:
-        """Fresh run: envs reset, agent initialised, demos (if any) recorded into the buffers."""
+        """Fresh run: envs reset, agent initialised, empty buffers; with demos, the `DemoPhase`
+        that the first epochs record them in (the envs are then reset by its last step)."""
         cfg, pipe = self.config, self.pipeline
         vec = self.make_vec(cfg.num_envs)
         env = vec.env
         env_key, agent_key, demo_key, key = jax.random.split(key, 4)
-        env_state = vec.reset(env_key)
+        demo_phase = None
+        if cfg.demos:
+            # The keys `expert.rollout(env, demo_key, demo_envs, ...)` resets its envs with.
+            reset_key = jax.random.split(demo_key)[0]
+            rounds = jax.random.split(reset_key, cfg.demo_envs).reshape(cfg.demo_rounds, -1)
+            keys = jnp.concatenate([rounds, jax.random.split(env_key, cfg.num_envs)[None]])
+            demo_phase = DemoPhase(keys=keys, step=jnp.zeros((), jnp.int32))
+            # A placeholder until the phase resets every env: no reset (physics, cameras,
+            # detector) compiled into the init.
+            env_state = _placeholder(jax.eval_shape(vec.reset, env_key), env_key)
+        else:
+            env_state = vec.reset(env_key)
         obs = _select(env_state.obs, pipe.obs_keys)
         if pipe.contrastive:
             encoder = curl.make_encoder(self.curl_config)
@@ -257,22 +307,15 @@ class Trainer:
             aux = curl.init(jax.random.fold_in(agent_key, 1), agent, self.curl_config)
         example = replay.make_step(obs, jnp.zeros((cfg.num_envs, env.action_size)), env_state)
         buffer = replay.init(example, self.sac_config.buffer_size)
-        demo_buffer = None
-        if cfg.demos:
-            _, trajectory = expert.rollout(
-                env,
-                demo_key,
-                cfg.demo_envs,
-                env.config.episode_length,
-                config=expert.ExpertConfig(aim=pipe.demo_aim),
-                vec=self.make_vec(cfg.demo_envs),
+        demo_slots = cfg.demo_rounds * env.config.episode_length
+        if cfg.demos and cfg.demo_mode == "prefill" and demo_slots > buffer.max_steps:
+            raise ValueError(
+                f"{cfg.demo_envs} demos of {env.config.episode_length} steps do not fit a replay "
+                f"buffer of {self.sac_config.buffer_size} transitions: raise --buffer-size"
             )
-            steps = replay.steps_from_trajectory(trajectory, pipe.obs_keys)
-            if cfg.demo_mode == "separate":
-                capacity = cfg.demo_envs * env.config.episode_length
-                demo_buffer = replay.add_trajectories(replay.init(example, capacity), steps)
-            else:
-                buffer = replay.add_trajectories(buffer, steps)
+        demo_buffer = None
+        if cfg.demos and cfg.demo_mode == "separate":
+            demo_buffer = replay.init(example, cfg.demo_envs * env.config.episode_length)
         window = cfg.success_window
         stats = EpisodeStats(
             finished=jnp.zeros((), jnp.int32),
@@ -289,12 +332,14 @@ class Trainer:
             key=key,
             env_steps=jnp.zeros((), jnp.int32),
             aux=aux,
+            demo_phase=demo_phase,
         )
 
     def make_epoch(
         self, batch_sharding: jax.sharding.Sharding | None = None
     ) -> Callable[[TrainState], tuple[TrainState, dict[str, jax.Array]]]:
-        """`epoch(state) -> (state, metrics)`: `steps_per_epoch` collect + update steps (pure).
+        """`epoch(state) -> (state, metrics)`: `steps_per_epoch` collect + update steps (pure);
+        a run with demos records them in its first `demo_steps` steps (`DemoPhase`).
 
         `batch_sharding` (of every `(G, B, ...)` batch leaf, e.g. B split over the devices'
         `envs` axis, `sharding.batch_sharding`) splits each gradient step's batch over devices:
@@ -329,31 +374,77 @@ class Trainer:
             zeros = jax.tree.map(lambda m: jnp.zeros(m.shape, m.dtype), metrics)
             return state.agent, state.aux, zeros
 
-        def step(state: TrainState, _) -> tuple[TrainState, dict[str, jax.Array]]:
-            key, act_key, random_key, learn_key = jax.random.split(state.key, 4)
+        def act(state: TrainState, warm: jax.Array, act_key, random_key) -> jax.Array:
+            """The policy's sampled action, uniform random ones until the buffer is warm."""
             obs = _select(state.env.obs, pipe.obs_keys)
-            warm = replay.num_valid(state.buffer) >= sac_cfg.min_replay_size
             policy_action = sac.select_action(state.agent, obs, act_key)
             random_action = jax.random.uniform(random_key, policy_action.shape, minval=-1, maxval=1)
-            action = jnp.where(warm, policy_action, random_action)
-            env_state = vec.step(state.env, action)
-            buffer = replay.add(state.buffer, replay.make_step(obs, action, env_state))
-            state = state.replace(env=env_state, buffer=buffer, key=key)
+            return jnp.where(warm, policy_action, random_action)
+
+        aim = expert.ExpertConfig(aim=pipe.demo_aim)
+        act_expertly = jax.vmap(functools.partial(expert.expert_action, vec.env, config=aim))
+
+        def record(state: TrainState, warm: jax.Array, act_key, random_key):
+            """The env step of the demo phase (`DemoPhase`), or of training once it is over:
+            the env state, the buffers, and what the phase's step `at` did."""
+            at = _phase_step(state.demo_phase, self.demo_steps, self.env_config.episode_length)
+            training = ~at.recording
+            action = jax.lax.cond(
+                at.expert,
+                lambda s, *_: act_expertly(s.env),
+                act,
+                state,
+                warm & training,
+                act_key,
+                random_key,
+            )
+            env_state = _begin_episodes(vec.step(_restart(state.env, at), action), at.reset)
+            slot = replay.make_step(_select(state.env.obs, pipe.obs_keys), action, env_state)
+            # A round's last slot closes its block: its next obs is not stored.
+            slot["boundary"] = slot["boundary"] | at.last
+            if state.demo_buffer is None:  # prefill: the demos go first into the main buffer
+                return env_state, replay.add(state.buffer, slot, training | at.expert), None, at
+            buffer = replay.add(state.buffer, slot, training)
+            return env_state, buffer, replay.add(state.demo_buffer, slot, at.expert), at
+
+        def step(state: TrainState, _) -> tuple[TrainState, dict[str, jax.Array]]:
+            key, act_key, random_key, learn_key = jax.random.split(state.key, 4)
+            warm = replay.num_valid(state.buffer) >= sac_cfg.min_replay_size
+            extra = {}
+            if state.demo_phase is None:
+                action = act(state, warm, act_key, random_key)
+                env_state = vec.step(state.env, action)
+                obs = _select(state.env.obs, pipe.obs_keys)
+                buffer = replay.add(state.buffer, replay.make_step(obs, action, env_state))
+                state = state.replace(env=env_state, buffer=buffer, key=key)
+                ended, env_steps = env_state.done, state.env_steps + 1
+            else:  # the same env step records the demos first: the phase's steps do not count
+                env_state, buffer, demo_buffer, at = record(state, warm, act_key, random_key)
+                training = ~at.recording
+                warm = warm & training
+                state = state.replace(
+                    env=env_state,
+                    buffer=buffer,
+                    demo_buffer=demo_buffer,
+                    key=jnp.where(training, key, state.key),
+                    demo_phase=at.advanced,
+                )
+                ended = jnp.where(training, env_state.done, 0.0)
+                env_steps = state.env_steps + training.astype(jnp.int32)
+                extra["train/recording_demos"] = at.recording.astype(jnp.float32)
             agent, aux, metrics = jax.lax.cond(warm, learn, skip, state, learn_key)
             # An episode ends at a `done` state (reset states are never done).
             stats = _record(
-                state.stats,
-                env_state.done,
-                env_state.metrics["reached"],
-                env_state.metrics["distance"],
+                state.stats, ended, env_state.metrics["reached"], env_state.metrics["distance"]
             )
             metrics = {
                 **metrics,
                 "env/reward": jnp.mean(env_state.reward),
                 "env/distance": jnp.mean(env_state.metrics["distance"]),
                 "train/updating": warm.astype(jnp.float32),
+                **extra,
             }
-            state = state.replace(agent=agent, aux=aux, stats=stats, env_steps=state.env_steps + 1)
+            state = state.replace(agent=agent, aux=aux, stats=stats, env_steps=env_steps)
             return state, metrics
 
         def epoch(state: TrainState) -> tuple[TrainState, dict[str, jax.Array]]:
@@ -432,3 +523,65 @@ def select_seed(tree: T, k: int) -> T:
 
 def _select(obs: dict[str, jax.Array], keys: tuple[str, ...]) -> dict[str, jax.Array]:
     return {k: obs[k] for k in keys}
+
+
+class _PhaseStep(NamedTuple):
+    """What one env step of a `DemoPhase` does."""
+
+    recording: jax.Array
+    """() bool: the step is the phase's (else it trains)."""
+    reset: jax.Array
+    """() bool: it resets every env to `keys` (a round's first step, and the phase's last)."""
+    expert: jax.Array
+    """() bool: the expert acts, and the transition is a demo."""
+    last: jax.Array
+    """() bool: the transition is its round's last."""
+    keys: jax.Array
+    """(num_envs,) the reset keys of the round."""
+    advanced: DemoPhase
+    """The phase after this step."""
+
+
+def _phase_step(phase: DemoPhase, total: int, episode_length: int) -> _PhaseStep:
+    """Step `phase.step` of a phase of `total` steps: rounds of a reset and `episode_length`
+    expert steps, then the training envs' reset (`DemoPhase`)."""
+    step = phase.step
+    recording = step < total
+    t = step % (episode_length + 1)  # 0: the round's reset
+    rounds = phase.keys.shape[0] - 1
+    return _PhaseStep(
+        recording=recording,
+        reset=recording & (t == 0),
+        expert=recording & (t > 0),
+        last=recording & (t == episode_length),
+        keys=phase.keys[jnp.minimum(step // (episode_length + 1), rounds)],
+        advanced=phase.replace(step=jnp.minimum(step + 1, total)),
+    )
+
+
+def _restart(env_state: State, at: _PhaseStep) -> State:
+    """`env_state`, marked done with `at.keys` as the next reset keys where `at.reset`: the next
+    `VecReachEnv.step` then starts every env afresh from them (as `reset(key)` would, whose
+    keys they are), whatever it held before."""
+    done = jnp.where(at.reset, jnp.ones_like(env_state.done), env_state.done)
+    rng = jnp.where(at.reset, at.keys, env_state.info["rng"])
+    return env_state.replace(done=done, info={**env_state.info, "rng": rng})
+
+
+def _begin_episodes(env_state: State, reset: jax.Array) -> State:
+    """A step's result with its NaN-reset count zeroed where every env was just `_restart`ed:
+    the step before a reset is not the new episodes' (a placeholder's may well blow up)."""
+    nan_resets = env_state.metrics["nan_resets"]
+    nan_resets = jnp.where(reset, jnp.zeros_like(nan_resets), nan_resets)
+    return env_state.replace(metrics={**env_state.metrics, "nan_resets": nan_resets})
+
+
+def _placeholder(shapes: T, key: jax.Array) -> T:
+    """A pytree of `shapes` (`jax.ShapeDtypeStruct` leaves): zeros, and keys split from `key`."""
+
+    def leaf(s: jax.ShapeDtypeStruct) -> jax.Array:
+        if jax.dtypes.issubdtype(s.dtype, jax.dtypes.prng_key):
+            return jax.random.split(key, s.shape)
+        return jnp.zeros(s.shape, s.dtype)
+
+    return jax.tree.map(leaf, shapes)

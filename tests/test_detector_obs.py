@@ -175,7 +175,7 @@ def test_true_boxes_replace_the_detector_and_the_frames_in_a_run(tmp_path):
     )
     trainer = training.Trainer(config, ENV_CONFIG, SAC_CONFIG)  # no detector
     assert not trainer.make_env().config.render and runs.load_detector(config) is None
-    shapes = jax.eval_shape(trainer.init, jax.random.key(0))  # demos included; no compile
+    shapes = jax.eval_shape(trainer.init, jax.random.key(0))  # with its demo phase; no compile
     stored = shapes.buffer.data["obs"]
     assert set(stored) == {"joints", "offsets"}
     assert stored["offsets"].shape[1:] == (NUM_ENVS, 2 * HISTORY)
@@ -213,12 +213,14 @@ def test_tiny_boxes_run_with_demos(untrained):
     # wrapper's mode, checked above. About a minute of CPU compile.
     pipeline, width = "boxes", HISTORY
     config = training.TrainConfig(
-        pipeline=pipeline, detector="unused", num_envs=NUM_ENVS, steps_per_epoch=6, demos=2
+        pipeline=pipeline, detector="unused", num_envs=NUM_ENVS, steps_per_epoch=7, demos=2
     )
     trainer = training.Trainer(config, ENV_CONFIG, SAC_CONFIG, detector=untrained)
     state = jax.jit(trainer.init)(jax.random.key(0))
     epoch = jax.jit(trainer.make_epoch(), compiler_options=FAST_COMPILE)
-    state, metrics = epoch(state)
+    assert trainer.demo_steps == 2 * 7  # a reset and 12 expert steps, the training envs' reset
+    for _ in range(3):  # the demo phase, then an epoch that learns
+        state, metrics = epoch(state)
     key = detector_obs.OBS_KEY[pipeline]
     stored = state.buffer.data["obs"]
     assert set(stored) == {"joints", key}  # no frames and no ball position in the buffer

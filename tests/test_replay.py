@@ -68,6 +68,17 @@ def test_empty_and_single_slot_give_mask_zero():
     assert int(replay.num_valid(buf)) == E
 
 
+def test_add_with_a_traced_write_flag_writes_or_leaves_the_buffer_as_it_was():
+    add = jax.jit(replay.add)
+    buf = replay.init(_step(0), capacity=4 * E)
+    for t in range(5):  # wrapped: slot 1 is the next, and holds t = 1
+        buf = _add(buf, _step(t))
+    kept = add(buf, _step(9), jnp.asarray(False))
+    jax.tree.map(np.testing.assert_array_equal, _np(kept), _np(buf))
+    written = add(buf, _step(9), jnp.asarray(True))
+    jax.tree.map(np.testing.assert_array_equal, _np(written), _np(_add(buf, _step(9))))
+
+
 def test_wrap_around_and_consistency():
     buf = replay.init(_step(0), capacity=5 * E)
     for t in range(8):

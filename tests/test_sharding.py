@@ -318,7 +318,8 @@ def test_layout_of_every_part_demo_buffer_included():
     for buffer in (layout.buffer, layout.demo_buffer):
         assert specs(buffer.data) == {P(None, sharding.ENV_AXIS)}
         assert specs((buffer.ptr, buffer.size)) == {P()}
-    assert specs((layout.agent, layout.stats, layout.key, layout.env_steps)) == {P()}
+    parts = (layout.agent, layout.stats, layout.key, layout.env_steps, layout.demo_phase)
+    assert specs(parts) == {P()}
     # A num_envs that is not the state's: the first env leaf is named.
     with pytest.raises(ValueError, match=r"env\..* should be the 2 envs"):
         sharding.train_state_shardings(shapes, sharding.make_mesh(1), 2)

@@ -1,11 +1,12 @@
 """The jitted training epoch: one trace, exact checkpoint/resume, determinism, learning, demo modes.
 
 Compiling an epoch (MJX step + SAC update + replay, one `lax.scan`) is most of this file's cost on
-CPU, so two trainers are compiled once for the module and shared: `PLAIN` (no demos) and
-`SEPARATE` (demos in their own buffer); `PREFILL` only adds its `init`. All three share one env and
-one tiny SAC config. The easy target box sits 9-12 cm straight below the home tip (about
-(0.147, 0.112, 0.399)): uniform random joint velocities rarely bring the tip within 2.5 cm of the
-ball in a 30-step episode, while SAC with demos learns it in a few thousand updates.
+CPU, so three trainers are compiled once for the module and shared: `PLAIN` (no demos),
+`SEPARATE` (demos in their own buffer) and `PREFILL` (demos in the main buffer; the epoch records
+them, `training.DemoPhase`). All three share one env and one tiny SAC config. The easy target
+box sits 9-12 cm straight below the home tip (about (0.147, 0.112, 0.399)): uniform random joint
+velocities rarely bring the tip within 2.5 cm of the ball in a 30-step episode, while SAC with
+demos learns it in a few thousand updates.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ import numpy as np
 import pytest
 from jit_count import CountingJit
 
-from mjx_reach import checkpoint, replay, sac, training
+from mjx_reach import checkpoint, expert, replay, runs, sac, training
 from mjx_reach.env import EnvConfig
 
 # About halves the CPU compiles (as in tests/test_expert.py); every comparison below is between
@@ -50,12 +51,17 @@ SAC_CONFIG = sac.SACConfig(
 PLAIN = training.Trainer(
     training.TrainConfig(num_envs=4, steps_per_epoch=10), ENV_CONFIG, SAC_CONFIG
 )
+# 5 steps an epoch (20 slots, fewer than min_replay_size: see PLAIN): the demo phase of 16 demos
+# (4 rounds of a reset and 30 steps, then the training envs' reset: 125 steps) ends with the 25th.
 SEPARATE = dataclasses.replace(
-    PLAIN, config=dataclasses.replace(PLAIN.config, demos=16, demo_mode="separate")
+    PLAIN,
+    config=dataclasses.replace(PLAIN.config, demos=16, demo_mode="separate", steps_per_epoch=5),
 )
 PREFILL = dataclasses.replace(
-    PLAIN, config=dataclasses.replace(PLAIN.config, demos=16, demo_mode="prefill")
+    SEPARATE, config=dataclasses.replace(SEPARATE.config, demo_mode="prefill")
 )
+DEMO_EPOCHS = SEPARATE.demo_steps // SEPARATE.config.steps_per_epoch
+assert DEMO_EPOCHS * SEPARATE.config.steps_per_epoch == SEPARATE.demo_steps
 # What a checkpoint stores beside the state (JSON: tuples come back as lists).
 CONFIG_JSON = json.loads(json.dumps(dataclasses.asdict(PLAIN.config)))
 LOSS_KEYS = ("train/critic_loss", "train/actor_loss", "train/alpha_loss")
@@ -99,6 +105,11 @@ def plain() -> Compiled:
 @pytest.fixture(scope="module")
 def separate() -> Compiled:
     return _compile(SEPARATE)
+
+
+@pytest.fixture(scope="module")
+def prefill() -> Compiled:
+    return _compile(PREFILL)
 
 
 _select_action = jax.jit(sac.select_action, static_argnames="deterministic")
@@ -317,16 +328,16 @@ def test_tiny_run_learns_to_reach_beyond_random(separate):
     # Random baseline, same env and episode bookkeeping: with the main buffer emptied before each
     # epoch, it never holds min_replay_size transitions, so every action is uniform random.
     state = separate.init(jax.random.key(100))
-    for _ in range(100):
+    for _ in range(200):
         state = state.replace(buffer=jax.tree.map(jnp.zeros_like, state.buffer))
         state, metrics = separate.epoch(state)
         assert float(metrics["train/updating"]) == 0.0
     random_successes, random_episodes = _success_counts(state)
     random_rate = random_successes / random_episodes
 
-    state, history = separate.run(separate.init(jax.random.key(0)), epochs=200)
+    state, history = separate.run(separate.init(jax.random.key(0)), epochs=400)
     before = _success_counts(state)
-    state, late = separate.run(state, epochs=100)
+    state, late = separate.run(state, epochs=200)
     successes, episodes = _success_counts(state) - before
     trained_rate = successes / episodes  # exploring policy, still updating: a lower bound
 
@@ -342,36 +353,95 @@ def test_tiny_run_learns_to_reach_beyond_random(separate):
 # --- demo modes ----------------------------------------------------------------------------------
 
 
+def _record_demos(compiled: Compiled, key: jax.Array):
+    """A run's state once its demo phase is over (`DEMO_EPOCHS` epochs), and their metrics."""
+    return compiled.run(compiled.init(key), epochs=DEMO_EPOCHS)
+
+
+def test_the_epoch_records_the_expert_rollout_of_the_demo_key(separate):
+    """The demo phase gives the demos that `expert.rollout` of all 16 demo envs at once gives
+    (what the init recorded before; the same episodes, to float rounding: a batch of 4 envs
+    rounds differently from one of 16), laid out as `add_trajectories` lays a rollout out; then
+    the training envs start from the reset of a run without demos, and nothing else has moved."""
+    key = jax.random.key(5)
+    fresh = separate.init(key)
+    fresh_key = jax.random.key_data(fresh.key)  # before the state is donated
+    state, history = _record_demos(separate, key)
+
+    assert [float(m["train/recording_demos"]) for m in history] == [1.0] * DEMO_EPOCHS
+    assert all(float(m["train/updating"]) == 0.0 for m in history)
+    np.testing.assert_array_equal(jax.random.key_data(state.key), fresh_key)
+    assert int(state.env_steps) == int(state.stats.finished) == int(state.agent.step) == 0
+    assert int(state.buffer.size) == 0
+    assert int(state.demo_phase.step) == SEPARATE.demo_steps
+
+    env_key, _, demo_key, _ = jax.random.split(key, 4)
+    env, length = SEPARATE.make_env(), ENV_CONFIG.episode_length
+    demo_envs = SEPARATE.config.demo_envs
+    vec = SEPARATE.make_vec(demo_envs)
+    rollout = functools.partial(expert.rollout, env, num_envs=demo_envs, num_steps=length, vec=vec)
+    _, trajectory = jax.jit(rollout, compiler_options=FAST_COMPILE)(demo_key)
+    steps = replay.steps_from_trajectory(trajectory, SEPARATE.pipeline.obs_keys)
+    example = jax.tree.map(lambda x: x[0], state.demo_buffer.data)
+    expected = replay.add_trajectories(replay.init(example, demo_envs * length), steps)
+    assert (int(state.demo_buffer.ptr), int(state.demo_buffer.size)) == (0, 4 * length)
+    worst = _assert_close_to(state.demo_buffer, expected, "demo buffer")
+    print(f"demos: largest error of any float leaf, relative to its scale, {worst:.1e}")
+
+    reset = jax.jit(SEPARATE.make_vec(4).reset, compiler_options=FAST_COMPILE)(env_key)
+    _assert_close_to(state.env, reset, "training envs")
+
+
 def test_separate_demo_mode_trains_and_keeps_demos_apart(separate):
-    state = separate.init(jax.random.key(5))
+    state, _ = _record_demos(separate, jax.random.key(5))
     assert state.demo_buffer is not None
     demos = jax.device_get(state.demo_buffer)
     assert int(replay.num_valid(state.demo_buffer)) > 0
     assert int(replay.num_valid(state.buffer)) == 0  # demos are not in the main buffer
 
-    state, history = separate.run(state, epochs=3)
+    state, history = separate.run(state, epochs=4)
 
     _assert_finite_losses(history)
     assert history[0]["train/updating"] == 0.0 and history[-1]["train/updating"] == 1.0
+    assert all(m["train/recording_demos"] == 0.0 for m in history)
     assert int(state.agent.step) > 0
     assert_trees_equal(state.demo_buffer, demos)  # sampled, never written by collection
 
 
-def test_prefill_writes_the_demos_into_the_main_buffer(separate):
-    prefill_init = jax.jit(PREFILL.init, compiler_options=FAST_COMPILE)
+def test_prefill_writes_the_demos_into_the_main_buffer(separate, prefill):
     key = jax.random.key(6)
-    prefilled = prefill_init(key)
-    reference = separate.init(key)  # same key: the same demo rollout, in its own buffer
+    prefilled, _ = _record_demos(prefill, key)
+    reference, _ = _record_demos(separate, key)  # same key: the same demos, in their own buffer
 
     assert prefilled.demo_buffer is None
     slots = reference.demo_buffer.max_steps
     assert slots == math.ceil(16 / 4) * ENV_CONFIG.episode_length
     assert int(prefilled.buffer.size) == int(prefilled.buffer.ptr) == slots
-    # The main buffer's first slots are the demo rollout, slot for slot.
+    # The main buffer's first slots are the demos, slot for slot.
     head = jax.tree.map(lambda x: x[:slots], prefilled.buffer.data)
     assert_trees_equal(head, reference.demo_buffer.data)
     valid = int(replay.num_valid(prefilled.buffer))
     assert 0 < valid <= PREFILL.config.demo_envs * (ENV_CONFIG.episode_length - 1)
     assert float(jnp.sum(prefilled.buffer.data["terminal"])) > 0  # the expert's successes
-    # Enough to start SAC updates on the first step.
+    # Enough to start SAC updates on the first step after the phase.
     assert valid >= SAC_CONFIG.min_replay_size
+    state, history = prefill.run(prefilled, epochs=1)
+    assert history[0]["train/updating"] == 1.0
+    assert int(state.buffer.size) == slots + PREFILL.config.steps_per_epoch
+
+
+def test_a_run_whose_init_recorded_its_demos_restores_with_its_phase_over(separate, tmp_path):
+    """A checkpoint of version 3 (the demos recorded by the init: no `DemoPhase` saved) reads
+    back as the run it was, its demo phase over."""
+    state, _ = _record_demos(separate, jax.random.key(7))
+    saved = jax.tree.map(lambda x: x[None], state.replace(demo_phase=None))  # the seed axis
+    directory = checkpoint.checkpoint_dir(tmp_path)
+    with checkpoint.CheckpointSaver(directory) as saver:
+        saver.save(1, saved, {"version": 3})
+
+    restored, step = runs.restore_run(directory, SEPARATE, {"version": 3})
+
+    assert step == 1
+    assert_trees_equal(restored.replace(demo_phase=None), saved)
+    assert int(restored.demo_phase.step[0]) == SEPARATE.demo_steps
+    assert restored.demo_phase.keys.shape == state.demo_phase.keys[None].shape
