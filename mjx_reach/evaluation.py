@@ -20,7 +20,7 @@ import numpy as np
 
 from mjx_reach import sac, training
 from mjx_reach.sharding import ENV_AXIS
-from mjx_reach.vec_env import VecEnv
+from mjx_reach.vec_env import VecEnv, reset_by_step
 
 EVAL_SEED = 1_000_003
 """Seed of the evaluation episodes (`train.py eval --seed`, and the end of every training run):
@@ -60,6 +60,7 @@ def make_evaluate(
 
         def step(carry, t):
             state, ended, reached, distance = carry
+            # Step t of the episode acts with key t (step -1 is the reset; its action is unused).
             action, _ = policy(state.obs, jax.random.fold_in(act_key, t))
             nxt = vec.step(state, action)
             # Only the first episode of each env counts; later ones (after a reset) are ignored.
@@ -70,13 +71,15 @@ def make_evaluate(
             frames = state.obs["pixels"] if record_frames else None
             return (nxt, ended, reached, distance), frames
 
-        state = vec.reset(key)
+        # The first step resets every env to `vec.reset(key)`'s episodes: the program compiles
+        # the env's step alone, not a reset beside it (`vec_env.reset_by_step`).
+        state = reset_by_step(vec, key)
         zeros = jnp.zeros((num_envs,), jnp.float32)
-        init = (state, jnp.zeros((num_envs,), bool), zeros, state.metrics["distance"])
-        (_, _, reached, distance), frames = jax.lax.scan(step, init, jnp.arange(length))
+        init = (state, jnp.zeros((num_envs,), bool), zeros, zeros)
+        (_, _, reached, distance), frames = jax.lax.scan(step, init, jnp.arange(-1, length))
         out = {"reached": reached, "final_distance": distance}
         if record_frames:
-            out["pixels"] = frames
+            out["pixels"] = frames[1:]
         return out
 
     return evaluate

@@ -34,7 +34,7 @@ from mjx_reach.detector.saved import TRAIN_HINT
 from mjx_reach.detector_obs import DetectorObsEnv
 from mjx_reach.env import EnvConfig, ReachEnv, State
 from mjx_reach.pipelines import Pipeline, PipelineName, get_pipeline
-from mjx_reach.vec_env import VecReachEnv
+from mjx_reach.vec_env import VecReachEnv, reset_by_step, reset_next
 
 T = TypeVar("T")
 
@@ -284,9 +284,9 @@ class Trainer:
             rounds = jax.random.split(reset_key, cfg.demo_envs).reshape(cfg.demo_rounds, -1)
             keys = jnp.concatenate([rounds, jax.random.split(env_key, cfg.num_envs)[None]])
             demo_phase = DemoPhase(keys=keys, step=jnp.zeros((), jnp.int32))
-            # A placeholder until the phase resets every env: no reset (physics, cameras,
-            # detector) compiled into the init.
-            env_state = _placeholder(jax.eval_shape(vec.reset, env_key), env_key)
+            # The phase's steps reset every env: no reset (physics, cameras, detector) compiled
+            # into the init.
+            env_state = reset_by_step(vec, env_key)
         else:
             env_state = vec.reset(env_key)
         obs = _select(env_state.obs, pipe.obs_keys)
@@ -398,7 +398,8 @@ class Trainer:
                 act_key,
                 random_key,
             )
-            env_state = _begin_episodes(vec.step(_restart(state.env, at), action), at.reset)
+            env_state = vec.step(reset_next(state.env, at.keys, at.reset), action)
+            env_state = _begin_episodes(env_state, at.reset)
             slot = replay.make_step(_select(state.env.obs, pipe.obs_keys), action, env_state)
             # A round's last slot closes its block: its next obs is not stored.
             slot["boundary"] = slot["boundary"] | at.last
@@ -559,29 +560,9 @@ def _phase_step(phase: DemoPhase, total: int, episode_length: int) -> _PhaseStep
     )
 
 
-def _restart(env_state: State, at: _PhaseStep) -> State:
-    """`env_state`, marked done with `at.keys` as the next reset keys where `at.reset`: the next
-    `VecReachEnv.step` then starts every env afresh from them (as `reset(key)` would, whose
-    keys they are), whatever it held before."""
-    done = jnp.where(at.reset, jnp.ones_like(env_state.done), env_state.done)
-    rng = jnp.where(at.reset, at.keys, env_state.info["rng"])
-    return env_state.replace(done=done, info={**env_state.info, "rng": rng})
-
-
 def _begin_episodes(env_state: State, reset: jax.Array) -> State:
-    """A step's result with its NaN-reset count zeroed where every env was just `_restart`ed:
-    the step before a reset is not the new episodes' (a placeholder's may well blow up)."""
+    """A step's result with its NaN-reset count zeroed where it reset every env (`reset_next`),
+    as `reset` starts it: the count carried over is of the demos before."""
     nan_resets = env_state.metrics["nan_resets"]
     nan_resets = jnp.where(reset, jnp.zeros_like(nan_resets), nan_resets)
     return env_state.replace(metrics={**env_state.metrics, "nan_resets": nan_resets})
-
-
-def _placeholder(shapes: T, key: jax.Array) -> T:
-    """A pytree of `shapes` (`jax.ShapeDtypeStruct` leaves): zeros, and keys split from `key`."""
-
-    def leaf(s: jax.ShapeDtypeStruct) -> jax.Array:
-        if jax.dtypes.issubdtype(s.dtype, jax.dtypes.prng_key):
-            return jax.random.split(key, s.shape)
-        return jnp.zeros(s.shape, s.dtype)
-
-    return jax.tree.map(leaf, shapes)

@@ -4,18 +4,25 @@ evaluation need of a batch (it or a wrapper of it such as `detector_obs.Detector
 `VecReachEnv` renders all envs at once (so the Warp backend can be used) and resets finished envs
 on the step after they end ("next-step" auto-reset), so the terminal observation of every episode
 is seen once and no frame is rendered twice. One env's pure `reset` / `step` are `env.py`'s.
+
+`reset_next` and `reset_by_step` reset envs through that auto-reset: a program that steps the envs
+anyway (the training epoch, the evaluation) then starts episodes with the reset its step already
+holds, instead of compiling the reset physics, cameras and detector a second time for `reset`.
 """
 
 from __future__ import annotations
 
-from typing import Protocol
+from typing import Protocol, TypeVar
 
 import jax
+import jax.numpy as jnp
 from mujoco import mjx
 
 from mjx_reach import randomize, render, renderers
 from mjx_reach.env import CAMERAS, ReachEnv, State, select_state
 from mjx_reach.sharding import per_env_shard
+
+T = TypeVar("T")
 
 
 class VecEnv(Protocol):
@@ -88,3 +95,31 @@ class VecReachEnv:
         if rand is not None:
             rgb = jax.vmap(rand.develop)(rgb, draws, state.info["step"])
         return state.replace(obs={**state.obs, **self.env.pixel_obs(rgb)})
+
+
+def reset_next(state: State, keys: jax.Array, where: jax.Array | bool = True) -> State:
+    """`state` with its envs marked to start afresh from their keys of `keys` (num_envs,) on the
+    next `step` (the action then ignored), where `where` (a bool or one per env, traced or not)
+    holds: that step returns for them the state `reset` gives from the same keys (`reset(key)`
+    splits `key` into `jax.random.split(key, num_envs)`), whatever `state` held."""
+    done = jnp.where(where, jnp.ones_like(state.done), state.done)
+    rng = jnp.where(where, keys, state.info["rng"])
+    return state.replace(done=done, info={**state.info, "rng": rng})
+
+
+def reset_by_step(vec: VecEnv, key: jax.Array) -> State:
+    """A state of `vec.reset(key)`'s shapes whose next `vec.step` gives `vec.reset(key)`'s state
+    (to float rounding: another program); nothing is computed for it but the reset keys."""
+    placeholder = _zeros(jax.eval_shape(vec.reset, key), key)
+    return reset_next(placeholder, jax.random.split(key, vec.num_envs))
+
+
+def _zeros(shapes: T, key: jax.Array) -> T:
+    """A pytree of `shapes` (`jax.ShapeDtypeStruct` leaves): zeros, and keys split from `key`."""
+
+    def leaf(s: jax.ShapeDtypeStruct) -> jax.Array:
+        if jax.dtypes.issubdtype(s.dtype, jax.dtypes.prng_key):
+            return jax.random.split(key, s.shape)
+        return jnp.zeros(s.shape, s.dtype)
+
+    return jax.tree.map(leaf, shapes)

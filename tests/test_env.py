@@ -6,6 +6,8 @@ reset and step for the whole suite); tests rebuild states with `.replace` outsid
 and the trace-count test at the end checks that none of that made the step recompile.
 """
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -15,6 +17,7 @@ from conftest import NUM_ENVS
 from mujoco import mjx
 
 from mjx_reach.env import ARM_JOINTS, VELOCITY_LIMITS, EnvConfig, ReachEnv, load_model
+from mjx_reach.vec_env import reset_by_step, reset_next
 
 # Standard DH of the UR3 (m, rad).
 DH_D = np.array([0.1519, 0.0, 0.0, 0.11235, 0.08535, 0.0819])
@@ -440,6 +443,26 @@ def test_an_auto_reset_of_data_and_obs_restarts_the_episode(vec_reset, vec_step,
     np.testing.assert_array_equal(after.info["target_pos"], np.tile(UNREACHABLE, (NUM_ENVS, 1)))
     np.testing.assert_array_equal(after.metrics["reached"], 0.0)
     np.testing.assert_allclose(after.data.time, 0.05, rtol=1e-6)
+
+
+def test_a_reset_through_the_step_starts_reset_s_episodes(vec_env, vec_reset, vec_step, rng):
+    """`reset_by_step` and `reset_next` start episodes with the step's own auto-reset: the state
+    the next step returns is `reset`'s of the same keys (to float rounding: another program),
+    from a placeholder or from an episode under way, for the marked envs only."""
+    key = jax.random.key(15)
+    reset = vec_reset(key)
+    started = vec_step(reset_by_step(vec_env, key), random_actions(rng))
+    close = functools.partial(np.testing.assert_allclose, rtol=1e-6, atol=1e-6)
+    parts = ("data", "obs", "metrics", "reward", "done")
+    jax.tree.map(close, *([getattr(s, p) for p in parts] for s in (started, reset)))
+    np.testing.assert_array_equal(*(jax.random.key_data(s.info["rng"]) for s in (started, reset)))
+    under_way = vec_step(vec_step(reset, random_actions(rng)), random_actions(rng))
+    keys = jax.random.split(key, NUM_ENVS)
+    marked = np.arange(NUM_ENVS) < 2
+    restarted = vec_step(reset_next(under_way, keys, marked), random_actions(rng))
+    np.testing.assert_allclose(restarted.obs["joints"][:2], reset.obs["joints"][:2], atol=1e-6)
+    np.testing.assert_array_equal(restarted.info["step"], [0, 0, 3, 3])
+    assert vec_step.traces == 1
 
 
 def test_restart_keeps_the_entries_a_wrapper_added(env, vec_reset):
