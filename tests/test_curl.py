@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import re
 from collections.abc import Callable
 from typing import Any
 
@@ -262,6 +263,23 @@ def test_curl_step_trains_encoder_and_w_and_keeps_the_actor_copy_in_sync(agent_a
     # The actor reads the critic's latest encoder (after the contrastive step) and never its own.
     assert _trees_equal(new_agent.actor_params["encoder"], new_agent.critic_params["encoder"])
     assert not _trees_equal(new_state.key_params, state.key_params)
+
+
+def test_a_curl_step_runs_the_encoder_once_per_params_and_view(agent_and_curl):
+    """One curl step's program encodes 7 times forward, as CURL's code does (next obs: actor and
+    target critic; obs: the critic loss, then after the critic step the actor loss, its critic
+    term and InfoNCE's query; the key view) and 2 times backward (critic loss, InfoNCE: a conv's
+    weight gradient per layer, an input gradient for all but the first). The 3 passes after the
+    critic step read the same params (the actor's encoder is the critic's, not a copy) and the
+    same crop, so XLA computes them once: 5 forward passes run."""
+    agent, state = agent_and_curl
+    key = jax.random.key(19)
+    lowered = _jit(curl.gradient_step).lower(agent, state, _batch(key), key)
+    layers = len(CURL_CONFIG.strides)
+    backward = 2 * (2 * layers - 1)
+    assert lowered.as_text().count("stablehlo.convolution") == 7 * layers + backward
+    compiled = lowered.compile().as_text()
+    assert len(re.findall(r" convolution\(", compiled)) == 5 * layers + backward
 
 
 def test_contrastive_step_alone_moves_key_encoder_by_tau(agent_and_curl):
