@@ -12,6 +12,7 @@ so physics = A, rendering = B - A, SAC = C - A, encoders = D - B - (C - A), and 
 epoch's env steps/s and updates/s. Collect-only epochs keep `min_replay_size` out of reach.
 
     python bench/pixel_epoch.py --pipeline curl --num-envs 64      # GPU
+    python bench/pixel_epoch.py --pipeline curl --num-envs 64 --compute-dtype bfloat16
     python bench/pixel_epoch.py --pipeline image --num-envs 4 --batch-size 16 \
         --updates-per-step 2 --steps 10 --image-size 16           # a CPU check of the script
 """
@@ -51,6 +52,12 @@ def main() -> None:
     parser.add_argument("--image-size", type=int, default=64)
     parser.add_argument("--render-backend", choices=("jax", "pallas"), default=None)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument(
+        "--compute-dtype",
+        choices=("float32", "bfloat16"),
+        default="float32",
+        help="the curl encoders' compute dtype (CurlConfig.compute_dtype; curl pipeline only)",
+    )
     args = parser.parse_args()
     backend = args.render_backend or ("pallas" if jax.default_backend() == "gpu" else "jax")
     env_config = EnvConfig(image_size=args.image_size, render_backend=backend)
@@ -66,7 +73,8 @@ def main() -> None:
         train_config = training.TrainConfig(
             pipeline=pipeline, num_envs=args.num_envs, steps_per_epoch=args.steps
         )
-        return training.Trainer(train_config, env_config, config, curl.CurlConfig())
+        curl_config = curl.CurlConfig(compute_dtype=args.compute_dtype)
+        return training.Trainer(train_config, env_config, config, curl_config)
 
     t = {
         "A": time_epoch(trainer("state", cold), args.repeats),
@@ -86,7 +94,7 @@ def main() -> None:
     print(
         f"{args.pipeline} epoch on {device.platform} ({device.device_kind}): {args.num_envs} "
         f"envs x {args.steps} steps, {args.updates_per_step} updates of batch {args.batch_size} "
-        f"per step, {args.image_size}px frames, {backend} renderer"
+        f"per step, {args.image_size}px frames, {backend} renderer, {args.compute_dtype} encoders"
     )
     rate = f"{steps / t['D']:,.1f} env steps/s, {updates / t['D']:,.1f} updates/s"
     print(f"  epoch: {t['D']:.3f} s = {rate}")

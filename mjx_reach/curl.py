@@ -74,6 +74,10 @@ class CurlConfig:
     """Adam learning rate of the contrastive step over the encoder and W (CURL's encoder_lr)."""
     key_tau: float = 0.05
     """Momentum (EMA) step size of the key encoder (CURL's encoder_tau)."""
+    compute_dtype: Literal["float32", "bfloat16"] = "float32"
+    """Dtype the encoder's convs and dense layer compute in (all its copies: the critic's, the
+    actor's, the target's and the key encoder); params, LayerNorm, features and every loss stay
+    float32 (`networks.ConvEncoder.compute_dtype`)."""
 
     def __post_init__(self) -> None:
         if self.encoder not in ("paper", "curl"):
@@ -89,6 +93,11 @@ class CurlConfig:
             raise ValueError(f"{_named('key_tau')} must be in (0, 1], got {self.key_tau}")
         if self.lr <= 0:
             raise ValueError(f"{_named('lr')} must be > 0, got {self.lr}")
+        if self.compute_dtype not in ("float32", "bfloat16"):
+            raise ValueError(
+                f"{_named('compute_dtype')} must be 'float32' or 'bfloat16', got "
+                f"{self.compute_dtype!r}"
+            )
 
     @property
     def strides(self) -> tuple[int, ...]:
@@ -120,6 +129,7 @@ def make_pixel_encoder(cfg: CurlConfig) -> networks.ConvEncoder:
         features=cfg.latent_dim,
         layer_norm_tanh=cfg.layer_norm_tanh,
         crop_size=cfg.crop_size,
+        compute_dtype=cfg.compute_dtype,
     )
 
 

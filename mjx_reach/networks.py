@@ -260,15 +260,20 @@ class ConvEncoder(nn.Module):
     and bilinear logits that stay in range."""
     crop_size: int | None = None
     """Centre-crop larger frames to this side first; None: use frames as they come."""
+    compute_dtype: str = "float32"
+    """Dtype the convs and dense layers compute in (`bfloat16`: half the memory traffic, and the
+    GPU's bf16 tensor cores); the params stay float32 (cast per use), the LayerNorm and the
+    output are float32, so the losses downstream are too."""
 
     @nn.compact
     def __call__(self, pixels: jax.Array) -> jax.Array:
         if len(self.filters) != len(self.strides):
             raise ValueError(f"filters {self.filters} and strides {self.strides} differ in length")
+        dtype = jnp.dtype(self.compute_dtype)
         x = stack_cameras(pixels)  # (..., H, W, 6)
         if self.crop_size is not None and x.shape[-2] > self.crop_size:
             x = center_crop(x, self.crop_size)
-        x = x.astype(jnp.float32) / 255.0
+        x = (x.astype(jnp.float32) / 255.0).astype(dtype)
         for width, stride in zip(self.filters, self.strides, strict=True):
             x = nn.Conv(
                 width,
@@ -276,12 +281,14 @@ class ConvEncoder(nn.Module):
                 strides=stride,
                 padding="VALID",
                 kernel_init=default_init(),
+                dtype=dtype,
             )(x)
             x = nn.relu(x)
         x = jnp.reshape(x, x.shape[:-3] + (-1,))
         for size in self.hidden_sizes:
-            x = nn.relu(nn.Dense(size, kernel_init=default_init())(x))
-        x = nn.Dense(self.features, kernel_init=default_init(1.0))(x)
+            x = nn.relu(nn.Dense(size, kernel_init=default_init(), dtype=dtype)(x))
+        x = nn.Dense(self.features, kernel_init=default_init(1.0), dtype=dtype)(x)
+        x = x.astype(jnp.float32)
         if self.layer_norm_tanh:
             x = jnp.tanh(nn.LayerNorm()(x))
         return x

@@ -282,6 +282,41 @@ def test_a_curl_step_runs_the_encoder_once_per_params_and_view(agent_and_curl):
     assert len(re.findall(r" convolution\(", compiled)) == 5 * layers + backward
 
 
+# bf16 has 8 significant bits (relative rounding 2**-9); through 2 convs, a dense layer and the
+# LayerNorm the losses of a fixed batch moved by at most 1.1e-3 of their value here (1.2e-4 to
+# 2.1e-3 with the default 64 px encoder): 1% is the bound.
+BF16_TOLERANCE = 1e-2
+
+
+def test_bf16_encoders_keep_the_losses_within_1_percent_of_float32(agent_and_curl):
+    agent, state = agent_and_curl
+    half = dataclasses.replace(CURL_CONFIG, compute_dtype="bfloat16")
+    actor, critic = sac.make_networks(6, agent.config, curl.make_encoder(half))
+    # The same float32 params: only the encoders' compute dtype differs.
+    agent16, state16 = agent.replace(actor=actor, critic=critic), state.replace(config=half)
+    batch, key = _batch(jax.random.key(20)), jax.random.key(21)
+    query, positive = (_crop(k, batch["obs"]["pixels"], None, 4) for k in jax.random.split(key))
+
+    def losses(agent: sac.SACState, state: curl.CurlState) -> jax.Array:
+        params = {"encoder": curl.query_params(agent), "w": state.w}
+        return jnp.stack(
+            [
+                sac.critic_loss(agent.critic_params, agent, batch, key)[0],
+                sac.actor_loss(agent.actor_params, agent, batch, key)[0],
+                curl.contrastive_loss(params, state, query, positive)[0],
+            ]
+        )
+
+    lowered = _jit(losses).lower(agent16, state16)
+    assert "bf16" in lowered.as_text()  # the convs do run in bf16
+    full, halved = (
+        np.asarray(_jit(losses)(agent, state)),
+        np.asarray(lowered.compile()(agent16, state16)),
+    )
+    assert not np.array_equal(full, halved)
+    np.testing.assert_allclose(halved, full, rtol=BF16_TOLERANCE)
+
+
 def test_contrastive_step_alone_moves_key_encoder_by_tau(agent_and_curl):
     agent, state = agent_and_curl
     frames = _frames(jax.random.key(16))
