@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import re
 from collections.abc import Callable
 from typing import Any
 
@@ -262,6 +263,58 @@ def test_curl_step_trains_encoder_and_w_and_keeps_the_actor_copy_in_sync(agent_a
     # The actor reads the critic's latest encoder (after the contrastive step) and never its own.
     assert _trees_equal(new_agent.actor_params["encoder"], new_agent.critic_params["encoder"])
     assert not _trees_equal(new_state.key_params, state.key_params)
+
+
+def test_a_curl_step_runs_the_encoder_once_per_params_and_view(agent_and_curl):
+    """One curl step's program encodes 7 times forward, as CURL's code does (next obs: actor and
+    target critic; obs: the critic loss, then after the critic step the actor loss, its critic
+    term and InfoNCE's query; the key view) and 2 times backward (critic loss, InfoNCE: a conv's
+    weight gradient per layer, an input gradient for all but the first). The 3 passes after the
+    critic step read the same params (the actor's encoder is the critic's, not a copy) and the
+    same crop, so XLA computes them once: 5 forward passes run."""
+    agent, state = agent_and_curl
+    key = jax.random.key(19)
+    lowered = _jit(curl.gradient_step).lower(agent, state, _batch(key), key)
+    layers = len(CURL_CONFIG.strides)
+    backward = 2 * (2 * layers - 1)
+    assert lowered.as_text().count("stablehlo.convolution") == 7 * layers + backward
+    compiled = lowered.compile().as_text()
+    assert len(re.findall(r" convolution\(", compiled)) == 5 * layers + backward
+
+
+# bf16 has 8 significant bits (relative rounding 2**-9); through 2 convs, a dense layer and the
+# LayerNorm the losses of a fixed batch moved by at most 1.1e-3 of their value here (1.2e-4 to
+# 2.1e-3 with the default 64 px encoder): 1% is the bound.
+BF16_TOLERANCE = 1e-2
+
+
+def test_bf16_encoders_keep_the_losses_within_1_percent_of_float32(agent_and_curl):
+    agent, state = agent_and_curl
+    half = dataclasses.replace(CURL_CONFIG, compute_dtype="bfloat16")
+    actor, critic = sac.make_networks(6, agent.config, curl.make_encoder(half))
+    # The same float32 params: only the encoders' compute dtype differs.
+    agent16, state16 = agent.replace(actor=actor, critic=critic), state.replace(config=half)
+    batch, key = _batch(jax.random.key(20)), jax.random.key(21)
+    query, positive = (_crop(k, batch["obs"]["pixels"], None, 4) for k in jax.random.split(key))
+
+    def losses(agent: sac.SACState, state: curl.CurlState) -> jax.Array:
+        params = {"encoder": curl.query_params(agent), "w": state.w}
+        return jnp.stack(
+            [
+                sac.critic_loss(agent.critic_params, agent, batch, key)[0],
+                sac.actor_loss(agent.actor_params, agent, batch, key)[0],
+                curl.contrastive_loss(params, state, query, positive)[0],
+            ]
+        )
+
+    lowered = _jit(losses).lower(agent16, state16)
+    assert "bf16" in lowered.as_text()  # the convs do run in bf16
+    full, halved = (
+        np.asarray(_jit(losses)(agent, state)),
+        np.asarray(lowered.compile()(agent16, state16)),
+    )
+    assert not np.array_equal(full, halved)
+    np.testing.assert_allclose(halved, full, rtol=BF16_TOLERANCE)
 
 
 def test_contrastive_step_alone_moves_key_encoder_by_tau(agent_and_curl):
