@@ -32,7 +32,10 @@ Notes on Orbax 0.12.8 that this module relies on or guards against:
 
 from __future__ import annotations
 
+import asyncio
 import dataclasses
+import gc
+import inspect
 import logging
 import math
 import os
@@ -283,6 +286,7 @@ def restore(
         try:
             restored = manager.restore(step, args=args)
         except Exception as e:
+            _retire_dead_loop_leftovers()
             raise corrupt(path, step, manager.all_steps(), "it", e) from e
     finally:
         manager.close()
@@ -315,6 +319,33 @@ def _is_aborted_read_leftover(unraisable: Any) -> bool:
     if isinstance(exc, RuntimeError) and str(exc) == "Event loop is closed":
         return True
     return getattr(obj, "__qualname__", None) == "_read_array_index_and_device_put"
+
+
+def _retire_dead_loop_leftovers() -> None:
+    """Mark what a failed Orbax read left on its closed event loop as handled, so that Python
+    does not print it when collected (tens of lines after the one-line error, at random).
+
+    Orbax runs a restore's reads as asyncio tasks on a loop of its own and closes that loop once
+    the first read fails, without cancelling the others (`asyncio_utils.run_sync`). When
+    collected, the other reads, failed with the same error, would log "Task exception was never
+    retrieved", and reads not yet started "Task was destroyed but it is pending!" and "coroutine
+    ... was never awaited"; which of them there are depends on the threads' timing. A closed loop
+    runs nothing again, so all of them exist when the read raises.
+    """
+    for obj in gc.get_objects():
+        if not isinstance(obj, asyncio.Future) or not obj.get_loop().is_closed():
+            continue
+        if obj.done():
+            if not obj.cancelled():
+                obj.exception()  # retrieved: its error is the one already reported
+        elif isinstance(obj, asyncio.Task):
+            obj._log_destroy_pending = False  # as asyncio does for tasks it leaves pending
+            coro = obj.get_coro()
+            if (
+                inspect.iscoroutine(coro)
+                and inspect.getcoroutinestate(coro) == inspect.CORO_CREATED
+            ):
+                coro.close()
 
 
 def _drop_aborted_read_leftovers() -> None:

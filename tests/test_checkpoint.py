@@ -1,6 +1,9 @@
 """Checkpoint round trips (bitwise, typed keys, uint8 buffers), keep-N, and every error path."""
 
+import asyncio
+import gc
 import json
+import warnings
 from pathlib import Path
 
 import jax
@@ -9,6 +12,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 import pytest
 from flax import struct
+from orbax.checkpoint._src import asyncio_utils
 
 from mjx_reach.checkpoint import (
     CheckpointError,
@@ -222,6 +226,39 @@ def test_corrupt_checkpoint(tmp_path, damage):
     # The older checkpoint is still fine.
     state, _, _ = restore(directory, abstract_state(make_state()), step=10)
     assert_bitwise_equal(state, make_state(10))
+
+
+def _orbax_read_that_fails(*_, **__) -> None:
+    """A read the way Orbax runs one (`asyncio_utils.run_sync`): its first failure closes the
+    event loop while two other reads have failed too and a fourth has not started; the failing
+    frames (held by the error's traceback) keep them."""
+
+    async def fail() -> None:
+        raise ValueError("DATA_LOSS")
+
+    async def read() -> None:
+        others = [asyncio.gather(fail(), fail())]
+        await asyncio.sleep(0)  # the two fail
+        # Scheduled as the loop stops (the failure's callback comes next): never started.
+        asyncio.get_running_loop().call_soon(lambda: others.append(asyncio.ensure_future(fail())))
+        raise ValueError("DATA_LOSS of the first read")
+
+    asyncio_utils.run_sync(read())
+
+
+def test_a_failed_read_leaves_nothing_that_prints_later(tmp_path, monkeypatch, caplog):
+    """The one-line error is all: asyncio would log each unretrieved failure of the other reads
+    and warn of the read never started, whenever they are collected (after the CLI's error)."""
+    directory = tmp_path / "checkpoints"
+    save(directory, [10])
+    monkeypatch.setattr(ocp.CheckpointManager, "restore", _orbax_read_that_fails)
+    with warnings.catch_warnings(record=True) as warned:
+        warnings.simplefilter("always")
+        with pytest.raises(CheckpointError, match="DATA_LOSS of the first read"):
+            restore(directory, abstract_state(make_state()))
+        gc.collect()
+    assert [r.getMessage() for r in caplog.records if r.name == "asyncio"] == []
+    assert [str(w.message) for w in warned] == []
 
 
 def test_lost_key_metadata_is_rewrapped_from_target(tmp_path):
