@@ -12,6 +12,12 @@ import sys
 os.environ.setdefault("MUJOCO_GL", "osmesa")  # headless MuJoCo renderer; read when mujoco loads
 # In-process runs leave the user's compile cache alone; test_compile_cache runs its own.
 os.environ["MJX_REACH_COMPILE_CACHE"] = "off"
+# XLA's lowest backend optimisation level for every compile, in the test process and the
+# train.py subprocesses that inherit it: it about halves a CPU compile, most of the suite's cost.
+# Tests that compare two programs' outputs bit for bit pin their programs' level (test_randomize).
+os.environ["XLA_FLAGS"] = (
+    f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level=0".strip()
+)
 
 import pytest  # noqa: E402
 from jit_count import CountingJit  # noqa: E402

@@ -31,6 +31,9 @@ PRESET = PRESETS["distractor"]  # every part on
 BALLS = ((0.25, 0.10, 0.15), (0.30, -0.15, 0.25), (0.20, 0.0, 0.10))
 DISTRACTORS = ((0.30, -0.12, 0.12), (0.22, 0.15, 0.20), (0.35, 0.18, 0.30))
 N = len(BALLS)
+# `clean` and `looked` are two programs whose frames are compared bit for bit: both at XLA's
+# default level, not the suite's level 0 (conftest), under which their float rounding differs.
+XLA_O3 = {"xla_backend_optimization_level": 3}
 
 
 @pytest.fixture(scope="module")
@@ -82,13 +85,14 @@ def draws(draw, keys) -> randomize.Draws:
 
 @pytest.fixture(scope="module")
 def clean(scene, states) -> render.Frames:
-    return jax.device_get(jax.jit(jax.vmap(lambda d: render.render(scene, d)))(states))
+    render_clean = jax.jit(jax.vmap(lambda d: render.render(scene, d)), compiler_options=XLA_O3)
+    return jax.device_get(render_clean(states))
 
 
 @pytest.fixture(scope="module")
 def looked(scene):
     """Jitted `(data, full look) -> Frames` of a batch, the JAX caster."""
-    return jax.jit(jax.vmap(lambda d, look: render.render(scene, d, look)))
+    return jax.jit(jax.vmap(lambda d, look: render.render(scene, d, look)), compiler_options=XLA_O3)
 
 
 def _full(scene: render.Scene, look: render.Look | None) -> render.Look:
