@@ -445,3 +445,11 @@ def test_a_run_whose_init_recorded_its_demos_restores_with_its_phase_over(separa
     assert_trees_equal(restored.replace(demo_phase=None), saved)
     assert int(restored.demo_phase.step[0]) == SEPARATE.demo_steps
     assert restored.demo_phase.keys.shape == state.demo_phase.keys[None].shape
+
+
+def test_prefill_demos_that_do_not_fit_the_buffer_are_refused():
+    small = dataclasses.replace(
+        PREFILL, sac_config=dataclasses.replace(SAC_CONFIG, buffer_size=100)
+    )
+    with pytest.raises(ValueError, match="raise --buffer-size"):
+        jax.eval_shape(small.init, jax.random.key(0))  # 25 slots for 4 x 30 demo steps
