@@ -311,6 +311,24 @@ class _ReadOnlyNoticeFilter(logging.Filter):
 _READ_ONLY_FILTER = _ReadOnlyNoticeFilter()
 
 
+class _AbortedReadLogFilter(logging.Filter):
+    """Drops asyncio's "never retrieved" / "destroyed but pending" reports of a failed Orbax
+    read's other reads, collected before `_retire_dead_loop_leftovers` can mark them (during the
+    read's own unwinding): their error is the one the CheckpointError reports."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        message = record.getMessage()
+        leftover = message.startswith(
+            ("Task exception was never retrieved", "Task was destroyed but it is pending")
+        )
+        return not (leftover and any(name in message for name in _ORBAX_READS))
+
+
+_ORBAX_READS = ("async_deserialize", "_read_array_index_and_device_put")
+"""Orbax's read coroutines, as asyncio names them in those reports."""
+_ABORTED_READ_LOG_FILTER = _AbortedReadLogFilter()
+
+
 def _is_aborted_read_leftover(unraisable: Any) -> bool:
     """What a failed Orbax read leaves behind in `sys.unraisablehook`, after the read itself has
     raised (and been reported as one CheckpointError): the callbacks of its TensorStore reads
@@ -368,6 +386,9 @@ def _reader(path: Path) -> ocp.CheckpointManager:
     if _READ_ONLY_FILTER not in absl_logger.filters:
         absl_logger.addFilter(_READ_ONLY_FILTER)
     _drop_aborted_read_leftovers()
+    asyncio_logger = logging.getLogger("asyncio")
+    if _ABORTED_READ_LOG_FILTER not in asyncio_logger.filters:
+        asyncio_logger.addFilter(_ABORTED_READ_LOG_FILTER)
     # save_interval_steps=0: what read_only sets anyway, but Orbax warns when it has to.
     options = ocp.CheckpointManagerOptions(create=False, read_only=True, save_interval_steps=0)
     # Handlers named up front, so that `item_metadata` can read the state's tree before restoring.

@@ -3,6 +3,7 @@
 import asyncio
 import gc
 import json
+import logging
 import warnings
 from pathlib import Path
 
@@ -14,6 +15,7 @@ import pytest
 from flax import struct
 from orbax.checkpoint._src import asyncio_utils
 
+from mjx_reach import checkpoint
 from mjx_reach.checkpoint import (
     CheckpointError,
     CheckpointSaver,
@@ -317,3 +319,29 @@ def test_zero_size_leaves_round_trip(tmp_path):
     restored, _, _ = restore(tmp_path, abstract_state(state))
     assert restored["empty"].shape == (0,) and restored["nested"]["z"].shape == (4, 0)
     np.testing.assert_array_equal(restored["a"], state["a"])
+
+
+def test_asyncio_reports_of_a_failed_orbax_read_are_dropped_and_others_kept(caplog):
+    """asyncio reports a failed task when it is collected, which Orbax's other reads may be
+    while the first failure unwinds: those reports go, any other task's stay."""
+
+    async def async_deserialize():  # named as Orbax's read coroutine
+        raise ValueError("DATA_LOSS")
+
+    async def other():
+        raise ValueError("a real bug")
+
+    asyncio_logger = logging.getLogger("asyncio")
+    asyncio_logger.addFilter(checkpoint._ABORTED_READ_LOG_FILTER)
+    try:
+        loop = asyncio.new_event_loop()
+        tasks = [loop.create_task(async_deserialize()), loop.create_task(other())]
+        loop.run_until_complete(asyncio.sleep(0))
+        loop.close()
+        with caplog.at_level(logging.ERROR, logger="asyncio"):
+            del tasks
+            gc.collect()
+    finally:
+        asyncio_logger.removeFilter(checkpoint._ABORTED_READ_LOG_FILTER)
+    reports = [r.getMessage() for r in caplog.records if r.name == "asyncio"]
+    assert len(reports) == 1 and "other()" in reports[0], reports
