@@ -51,6 +51,10 @@ TINY = [
     "--updates-per-step", "1",
     "--checkpoint-every", "1",
     "--eval-episodes", "2",
+    # A replay of 1,000 transitions, not the CPU preset's 1e6 (these runs never update SAC
+    # either way): at the suite's XLA level 0, 200 steps of such a run took 32 s with 1e6 and 4 s
+    # with 1,000 on 2 CPU cores.
+    "--buffer-size", "1000",
 ]  # fmt: skip
 
 

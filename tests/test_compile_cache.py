@@ -24,6 +24,7 @@ TINY = [
     "--steps-per-epoch", "20",
     "--batch-size", "8",
     "--eval-episodes", "0",
+    "--buffer-size", "1000",  # as test_cli's TINY: the CPU preset's 1e6 is slow at XLA level 0
 ]  # fmt: skip
 
 

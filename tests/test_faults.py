@@ -35,6 +35,7 @@ TINY = [
     "--checkpoint-every", "1",
     "--keep-checkpoints", "5",
     "--eval-episodes", "2",
+    "--buffer-size", "1000",  # as test_cli's TINY: the CPU preset's 1e6 is slow at XLA level 0
 ]  # fmt: skip
 
 

@@ -21,7 +21,11 @@ import tyro
 from mjx_reach import cli, table1
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY = "--steps-per-epoch 50 --batch-size 8 --updates-per-step 1 --checkpoint-every 1"
+# test_cli's TINY flags, its greedy evaluation of 2 episodes and its replay of 1,000 included.
+TINY = (
+    "--steps-per-epoch 50 --batch-size 8 --updates-per-step 1 --checkpoint-every 1 "
+    "--eval-episodes 2 --buffer-size 1000"
+)
 
 
 def test_every_cell_is_a_command_train_py_accepts():
