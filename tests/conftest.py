@@ -27,6 +27,26 @@ from mjx_reach.vec_env import VecReachEnv
 
 NUM_ENVS = 4
 
+# The slowest files first, in the order of their summed test time in a whole-suite run on 2 CPU
+# cores (2026-12-16): each xdist worker takes the next file when it is done with one (pyproject's
+# --dist loadfile --no-loadscope-reorder keeps this order), so no long file is left to run alone
+# at the end while the other worker idles. The other files follow in collection order.
+SLOW_FILES_FIRST = (
+    "test_training.py",
+    "test_cli.py",
+    "test_detector_obs.py",
+    "test_curl.py",
+    "test_table1.py",
+    "test_faults.py",
+    "test_compile_cache.py",
+    "test_expert.py",
+    "test_robustness.py",
+    "test_sharding.py",
+    "test_env.py",
+    "test_render_pallas.py",
+    "test_detector.py",
+)
+
 # Opens a 1x1 context the way `mujoco.Renderer` does; run apart, so a failure cannot leave a
 # half-loaded GL library in the test process. It prints only the error (os._exit skips the
 # context's __del__, which adds a second, misleading one).
@@ -59,6 +79,12 @@ def pytest_configure(config: pytest.Config) -> None:
             "driver is present; or deselect these tests with -m 'not mujoco_gl'",
             returncode=pytest.ExitCode.USAGE_ERROR,
         )
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Run `SLOW_FILES_FIRST` first (a stable sort: each file's tests keep their order)."""
+    rank = {name: i for i, name in enumerate(SLOW_FILES_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
 
 
 @pytest.fixture(scope="session")
