@@ -195,11 +195,9 @@ SCRIPT = textwrap.dedent(
 def report() -> dict:
     """Run the 2-device checks in a fresh interpreter and parse its JSON report."""
     code = SCRIPT.format(rtol=RTOL, atol=ATOL, epochs=EPOCHS)
-    env = {
-        **os.environ,
-        "XLA_FLAGS": "--xla_force_host_platform_device_count=2 --xla_cpu_use_fusion_emitters=false",
-        "JAX_PLATFORMS": "cpu",
-    }
+    # The suite's XLA flags (conftest: optimisation level 0) and 2 CPU devices.
+    flags = "--xla_force_host_platform_device_count=2 --xla_cpu_use_fusion_emitters=false"
+    env = {**os.environ, "XLA_FLAGS": f"{os.environ['XLA_FLAGS']} {flags}", "JAX_PLATFORMS": "cpu"}
     result = subprocess.run(
         [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600
     )
