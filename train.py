@@ -85,6 +85,7 @@ def run(ready: launch.Launch, args: cli.TrainArgs, devices: int) -> None:
     (logdir / "config.json").write_text(json.dumps(config_json, indent=2))
 
     finished = int(state.stats.finished.min())  # the run ends when its slowest seed does
+    eval_program = None  # the greedy evaluation's, compiled beside training (a future)
     with (
         checkpoint.CheckpointSaver(ckpt_dir, max_to_keep=args.keep_checkpoints) as saver,
         logs.MetricsLogger(
@@ -99,6 +100,8 @@ def run(ready: launch.Launch, args: cli.TrainArgs, devices: int) -> None:
             state, per_seed = ready.epoch(state)
             per_seed = {k: np.asarray(v) for k, v in jax.device_get(per_seed).items()}
             compiled = compilation.compile_stats()
+            if eval_program is None and args.eval_episodes:  # after the epoch's own compile
+                eval_program = ready.compile_evaluation(args.eval_episodes)
             seconds = time.perf_counter() - tick - (compiled - compiled_before).seconds
             epoch += 1
             launch.check_finite(per_seed, epoch, saver)
@@ -138,14 +141,13 @@ def run(ready: launch.Launch, args: cli.TrainArgs, devices: int) -> None:
         bar.close()  # drawn at 100% before the evaluation runs
 
         # The saved policy's own figure: greedy, on episodes no run trained on.
-        tick, compiled_before = time.perf_counter(), compilation.compile_stats()
-        greedy = {}
-        if args.eval_episodes:
-            greedy = ready.evaluate(state.agent, args.eval_episodes)
+        greedy, eval_s, eval_compile_s = {}, 0.0, 0.0
+        if eval_program is not None:
+            tick = time.perf_counter()  # with what is left of its compile, if any
+            program, eval_compile_s = eval_program.result()  # raises what the compile raised
+            greedy = ready.evaluate(state.agent, args.eval_episodes, program)
+            eval_s = time.perf_counter() - tick
             logger.log(int(metrics["env_steps"]), logs.seed_summary(greedy))
-        eval_s = (
-            time.perf_counter() - tick - (compilation.compile_stats() - compiled_before).seconds
-        )
 
     plot = logs.plot_success(
         logdir / "metrics.csv",
@@ -173,6 +175,7 @@ def run(ready: launch.Launch, args: cli.TrainArgs, devices: int) -> None:
         f"time: compile {compiled.seconds:.0f} s ({compiled.cache_hits} programs from the "
         f"compile cache, {compiled.cache_writes} added), demos {demos_s:.0f} s, "
         f"learning {learning_s:.0f} s, evaluation {eval_s:.0f} s"
+        + (f" (its program compiled beside training in {eval_compile_s:.0f} s)" if greedy else "")
     )
     print(f"checkpoints in {ckpt_dir}, metrics in {logdir / 'metrics.csv'}, plot {plot}")
 

@@ -6,13 +6,20 @@ the program, its shapes, the XLA flags, the JAX version and the device, so a sec
 same configuration loads them instead of compiling. `enable_cache` turns that on (train.py does,
 by default); `compile_stats` adds up the seconds JAX spends tracing, lowering and compiling (or
 loading from the cache), so the host loop can report compile time apart from the rest.
+`in_background` compiles a program on another thread while the host loop runs (train.py's
+greedy evaluation, during training); its seconds are kept out of `compile_stats`.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import os
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import Future
 from pathlib import Path
+from typing import Any
 
 import jax
 from jax import monitoring
@@ -78,14 +85,19 @@ class CompileStats:
 
 _totals = {"seconds": 0.0, "cache_hits": 0, "cache_writes": 0}
 _listening = False
+# JAX calls the listeners on the thread that compiles: `in_background`'s thread marks itself,
+# so its compile is not taken for the host loop's (whose epoch times subtract compile seconds).
+_thread = threading.local()
 
 
 def _on_duration(event: str, seconds: float, **_: object) -> None:
-    if event in _COMPILE_EVENTS:
+    if event in _COMPILE_EVENTS and not getattr(_thread, "background", False):
         _totals["seconds"] += seconds
 
 
 def _on_event(event: str, **_: object) -> None:
+    if getattr(_thread, "background", False):
+        return
     if event == _CACHE_HIT:
         _totals["cache_hits"] += 1
     elif event == _CACHE_WRITE:
@@ -101,3 +113,26 @@ def compile_stats() -> CompileStats:
         monitoring.register_event_listener(_on_event)
         _listening = True
     return CompileStats(**_totals)
+
+
+def in_background(compile_fn: Callable[[], Any]) -> Future[tuple[Any, float]]:
+    """Run `compile_fn` (for example `jit(f).lower(shapes).compile`) on a new thread, and at
+    once return a future of its result and the seconds it took.
+
+    XLA compiles without holding the GIL, so the caller's jitted calls go on meanwhile; JAX's
+    config contexts (`jax.set_mesh`) are per thread, so `compile_fn` enters those it needs. The
+    thread is a daemon: a run stopped meanwhile does not wait for a compile it will not use.
+    """
+    compile_stats()  # listening before the thread compiles, so its events are seen as its own
+    future: Future[tuple[Any, float]] = Future()
+
+    def work() -> None:
+        _thread.background = True
+        tick = time.perf_counter()
+        try:
+            future.set_result((compile_fn(), time.perf_counter() - tick))
+        except BaseException as error:  # handed to whoever waits on the future
+            future.set_exception(error)
+
+    threading.Thread(target=work, name="background-compile", daemon=True).start()
+    return future

@@ -11,17 +11,20 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections.abc import Callable
+from concurrent.futures import Future
 from pathlib import Path
 from typing import Any
 
 import jax
 import numpy as np
 
-from mjx_reach import checkpoint, evaluation, run_dir, runs, sharding, training
+from mjx_reach import checkpoint, compilation, evaluation, run_dir, runs, sharding, training
 from mjx_reach.cli import TrainArgs, build_configs
 
 Epoch = Callable[[training.TrainState], tuple[training.TrainState, dict[str, jax.Array]]]
 """One jitted epoch of every seed: the state in (donated), the state and (seeds,) metrics out."""
+Evaluation = Callable[[Any], dict[str, jax.Array]]
+"""The compiled greedy evaluation of every seed's agent (`Launch.compile_evaluation`)."""
 
 
 def build(args: TrainArgs) -> tuple[jax.sharding.Mesh, training.Trainer | None]:
@@ -64,6 +67,8 @@ class Launch:
     """`trainer.init_seeds`, the object `shapes` was traced from: jax reuses that trace when it
     compiles the same function object (a fresh bound method would trace the whole init again)."""
     epoch: Epoch
+    mesh: jax.sharding.Mesh
+    """The devices the run is laid out over (the envs split, `sharding.make_mesh`)."""
     saved: dict[str, Any] | None
     """A resumed run's saved config (`checkpoint.load_config`); None for a new run."""
     removed: tuple[Path, ...] = ()
@@ -85,11 +90,34 @@ class Launch:
         """The run's configs as saved beside every checkpoint and as `config.json`."""
         return runs.configs_to_json(self.trainer)
 
-    def evaluate(self, agents: Any, episodes: int) -> dict[str, np.ndarray]:
-        """Each seed's greedy policy on `episodes` episodes no run trained on (`train.py eval`'s
-        default ones): one value per seed."""
+    def compile_evaluation(self, episodes: int) -> Future[tuple[Evaluation, float]]:
+        """`evaluate`'s program for the run's agents (their shapes and layout), compiled on
+        another thread (`compilation.in_background`): started while the run trains, it is ready
+        when training ends. A future of the compiled program and its compile seconds."""
         key = jax.random.key(evaluation.EVAL_SEED)
-        return evaluation.greedy_evaluation(self.trainer, agents, episodes, key)
+        program = evaluation.greedy_program(self.trainer, episodes, key)
+        agents = jax.tree.map(
+            lambda shape, where: jax.ShapeDtypeStruct(shape.shape, shape.dtype, sharding=where),
+            self.shapes.agent,
+            self.layout.agent,
+        )
+
+        def compile_program() -> Evaluation:
+            with jax.set_mesh(self.mesh):  # traced as the host loop's own calls are
+                return program.lower(agents).compile()
+
+        return compilation.in_background(compile_program)
+
+    def evaluate(
+        self, agents: Any, episodes: int, compiled: Evaluation | None = None
+    ) -> dict[str, np.ndarray]:
+        """Each seed's greedy policy on `episodes` episodes no run trained on (`train.py eval`'s
+        default ones): one value per seed. `compiled`: `compile_evaluation(episodes)`'s program
+        (else it is compiled now)."""
+        if compiled is None:
+            key = jax.random.key(evaluation.EVAL_SEED)
+            return evaluation.greedy_evaluation(self.trainer, agents, episodes, key)
+        return {k: np.asarray(v) for k, v in jax.device_get(compiled(agents)).items()}
 
 
 def default_logdir(args: TrainArgs) -> Path:
@@ -136,7 +164,9 @@ def open_run(
         out_shardings=(layout, sharding.replicated(mesh)),
         donate_argnums=0,
     )
-    return Launch(trainer, logdir, ckpt_dir, layout, shapes, init_seeds, epoch, saved, removed)
+    return Launch(
+        trainer, logdir, ckpt_dir, layout, shapes, init_seeds, epoch, mesh, saved, removed
+    )
 
 
 def check_finite(

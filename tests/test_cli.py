@@ -394,6 +394,8 @@ def test_the_run_ends_with_a_greedy_evaluation_logged_and_printed(tiny_run_and_o
     assert "training success (sampled policy, last " in done
     assert f"greedy evaluation on 2 fresh episodes {columns['eval/success_rate'][-1]:.1%}" in done
     assert f"final distance {distance:.3f} m" in done.rpartition("greedy")[2]
+    # Its program compiled on another thread while the run trained.
+    assert "(its program compiled beside training in " in out
 
 
 def test_eval_reports_success_and_writes_a_video(capsys, tiny_run, tmp_path):

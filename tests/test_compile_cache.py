@@ -13,6 +13,11 @@ import subprocess
 import sys
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
 from mjx_reach import compilation
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -73,3 +78,26 @@ def test_env_turns_the_cache_off(monkeypatch, tmp_path):
     monkeypatch.delenv(compilation.CACHE_ENV)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
     assert compilation.default_cache_dir() == tmp_path / "xdg" / "mjx_reach" / "jax"
+
+
+def test_a_background_compile_is_kept_out_of_the_host_loops_compile_time():
+    """train.py compiles the greedy evaluation beside training: its seconds must not be taken
+    off the epochs' times (which subtract the compile seconds counted meanwhile)."""
+    x = jnp.arange(7.0)
+    program = jax.jit(lambda v: jnp.sin(v) * 3.0 - v)
+    before = compilation.compile_stats()
+    compiled, seconds = compilation.in_background(lambda: program.lower(x).compile()).result()
+    assert compilation.compile_stats() - before == compilation.CompileStats()
+    assert seconds > 0
+    expected = np.sin(np.arange(7.0)) * 3.0 - np.arange(7.0)
+    np.testing.assert_allclose(compiled(x), expected, rtol=1e-6)
+    jax.jit(lambda v: jnp.cos(v) * 3.0 - v).lower(x).compile()  # the same on this thread
+    assert (compilation.compile_stats() - before).seconds > 0
+
+
+def test_a_failed_background_compile_raises_where_it_is_awaited():
+    def fails():
+        raise ValueError("bad shapes")
+
+    with pytest.raises(ValueError, match="bad shapes"):
+        compilation.in_background(fails).result()
