@@ -145,7 +145,7 @@ def run(ready: launch.Launch, args: cli.TrainArgs, devices: int) -> None:
         if eval_program is not None:
             tick = time.perf_counter()  # with what is left of its compile, if any
             program, eval_compile_s = eval_program.result()  # raises what the compile raised
-            greedy = ready.evaluate(state.agent, args.eval_episodes, program)
+            greedy = ready.evaluate(state.agent, program)
             eval_s = time.perf_counter() - tick
             logger.log(int(metrics["env_steps"]), logs.seed_summary(greedy))
 

@@ -90,13 +90,17 @@ _listening = False
 _thread = threading.local()
 
 
+def _counted() -> bool:
+    return not getattr(_thread, "background", False)
+
+
 def _on_duration(event: str, seconds: float, **_: object) -> None:
-    if event in _COMPILE_EVENTS and not getattr(_thread, "background", False):
+    if event in _COMPILE_EVENTS and _counted():
         _totals["seconds"] += seconds
 
 
 def _on_event(event: str, **_: object) -> None:
-    if getattr(_thread, "background", False):
+    if not _counted():
         return
     if event == _CACHE_HIT:
         _totals["cache_hits"] += 1

@@ -91,7 +91,8 @@ class Launch:
         return runs.configs_to_json(self.trainer)
 
     def compile_evaluation(self, episodes: int) -> Future[tuple[Evaluation, float]]:
-        """`evaluate`'s program for the run's agents (their shapes and layout), compiled on
+        """The greedy evaluation of the run's agents (`evaluation.greedy_program` for their
+        shapes and layout) on `episodes` episodes, compiled on
         another thread (`compilation.in_background`): started while the run trains, it is ready
         when training ends. A future of the compiled program and its compile seconds."""
         key = jax.random.key(evaluation.EVAL_SEED)
@@ -108,16 +109,11 @@ class Launch:
 
         return compilation.in_background(compile_program)
 
-    def evaluate(
-        self, agents: Any, episodes: int, compiled: Evaluation | None = None
-    ) -> dict[str, np.ndarray]:
-        """Each seed's greedy policy on `episodes` episodes no run trained on (`train.py eval`'s
-        default ones): one value per seed. `compiled`: `compile_evaluation(episodes)`'s program
-        (else it is compiled now)."""
-        if compiled is None:
-            key = jax.random.key(evaluation.EVAL_SEED)
-            return evaluation.greedy_evaluation(self.trainer, agents, episodes, key)
-        return {k: np.asarray(v) for k, v in jax.device_get(compiled(agents)).items()}
+    @staticmethod
+    def evaluate(agents: Any, program: Evaluation) -> dict[str, np.ndarray]:
+        """Each seed's greedy policy on the episodes of `program` (`compile_evaluation`'s: no
+        run trained on them, `train.py eval`'s default ones): host arrays, one value per seed."""
+        return {k: np.asarray(v) for k, v in jax.device_get(program(agents)).items()}
 
 
 def default_logdir(args: TrainArgs) -> Path:
