@@ -280,6 +280,7 @@ def cell_result(cell_dir: Path, episodes: int, wall_s: float) -> dict:
     # A full window of 1,000 episodes (or the run's own, when shorter) before a rate counts.
     to_target = episodes_to_target(counts, rates, min(1000, episodes))
     greedy = columns.get("eval/success_rate")
+    wall = columns["perf/wall_clock_s"]  # the evaluation's row after training has none
     log = (cell_dir / "train.log").read_text() if (cell_dir / "train.log").exists() else ""
     card = re.findall(r"on \d+ x \w+ \(([^)]*)\)", log)
     return {
@@ -290,7 +291,7 @@ def cell_result(cell_dir: Path, episodes: int, wall_s: float) -> dict:
         "episodes_to_95": to_target,
         "greedy_eval": None if greedy is None else float(greedy[np.isfinite(greedy)][-1]),
         "wall_clock_s": wall_s,
-        "train_wall_clock_s": float(columns["perf/wall_clock_s"][-1]),
+        "train_wall_clock_s": float(wall[np.isfinite(wall)][-1]),
         "card": card[-1] if card else "unknown",
     }
 

@@ -8,6 +8,8 @@ updating SAC): this checks the runner, not learning.
 
 from __future__ import annotations
 
+import json
+import math
 import os
 import signal
 import subprocess
@@ -87,6 +89,8 @@ def test_cut_short_table_resumes_only_the_missing_cells(tmp_path):
     assert "1 cells already finished (state-sparse), 1 to run" in done.stdout
     assert "table1: state-sparse:" not in done.stdout  # not started again
     assert first_result.read_bytes() == kept
+    # The metrics' last row is the greedy evaluation's, which has no wall clock of its own.
+    assert math.isfinite(json.loads(kept)["train_wall_clock_s"])
     doc = (tmp_path / "TABLE1.md").read_text()
     rows = [line for line in doc.splitlines() if line.startswith("| ") and "paper 10k" not in line]
     assert len(rows) == len(table1.CELLS)
