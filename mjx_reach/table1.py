@@ -267,6 +267,11 @@ def episodes_to_target(counts: np.ndarray, rates: np.ndarray, window: int) -> li
     ]
 
 
+def _last_logged(column: np.ndarray) -> float:
+    """A metric's last value, past the rows that did not log it (NaN in metrics.csv)."""
+    return float(column[np.isfinite(column)][-1])
+
+
 def cell_result(cell_dir: Path, episodes: int, wall_s: float) -> dict:
     """Per-seed success at 1/3, 2/3 and all of `episodes`, episodes to 95%, greedy evaluation,
     wall clock and card of a finished cell."""
@@ -280,7 +285,6 @@ def cell_result(cell_dir: Path, episodes: int, wall_s: float) -> dict:
     # A full window of 1,000 episodes (or the run's own, when shorter) before a rate counts.
     to_target = episodes_to_target(counts, rates, min(1000, episodes))
     greedy = columns.get("eval/success_rate")
-    wall = columns["perf/wall_clock_s"]  # the evaluation's row after training has none
     log = (cell_dir / "train.log").read_text() if (cell_dir / "train.log").exists() else ""
     card = re.findall(r"on \d+ x \w+ \(([^)]*)\)", log)
     return {
@@ -289,9 +293,10 @@ def cell_result(cell_dir: Path, episodes: int, wall_s: float) -> dict:
         "episodes": episodes,
         "at": at,
         "episodes_to_95": to_target,
-        "greedy_eval": None if greedy is None else float(greedy[np.isfinite(greedy)][-1]),
+        "greedy_eval": None if greedy is None else _last_logged(greedy),
         "wall_clock_s": wall_s,
-        "train_wall_clock_s": float(wall[np.isfinite(wall)][-1]),
+        # The metrics' last row is the greedy evaluation's, with no wall clock of its own.
+        "train_wall_clock_s": _last_logged(columns["perf/wall_clock_s"]),
         "card": card[-1] if card else "unknown",
     }
 
