@@ -13,12 +13,15 @@ enters the reward; their actors read a stop-gradient copy of the critic's encode
 (`detector_obs.py`) gives 5 head-ball box distances (every 5 steps) or the ball's pixel (x, y) at
 episode start, concatenated with the joint angles into an MLP's input (11 or 8 values). The pixel
 pipeline's demos sweep the ball's camera ray (`expert.ExpertConfig.aim`): its observation holds
-the ray, not the depth.
+the ray, not the depth. The boxes pipeline's distances do not fix the ray either, but its demos
+sweep it too: measured, cloning them lifts it where the straight reach's demos lowered it.
 
 Two are not the paper's, each one well-known change to one of its pipelines (docs/RESULTS.md):
 `boxes-offset` is `boxes` with the signed head-to-ball offset (dx, dy) in place of the bare
-distance (16 values), and `image-aug` is `image` trained on randomly shifted frames (DrQ's
-augmentation: pad by 4 px, crop back; `curl.random_crop`), acting on the whole frames.
+distance (16 values): with the joints (which place the head in the image) it fixes the ball's
+camera ray as `pixel`'s observation does, so its demos sweep that ray too. `image-aug` is
+`image` trained on randomly shifted frames (DrQ's augmentation: pad by 4 px, crop back;
+`curl.random_crop`), acting on the whole frames.
 """
 
 from __future__ import annotations
@@ -52,8 +55,9 @@ class Pipeline:
     """`boxes` or `pixel`: the env is wrapped in `detector_obs.DetectorObsEnv` (needs a trained
     detector); None: no detector."""
     demo_aim: str = "ball"
-    """Where the demonstrator aims (`expert.ExpertConfig.aim`): `ray` for the pixel pipeline,
-    whose observation fixes the ball's camera ray but not its depth along it."""
+    """Where the demonstrator aims (`expert.ExpertConfig.aim`): `ray` for the pipelines whose
+    observation fixes the ball's camera ray but not its depth along it (`pixel`,
+    `boxes-offset`), and for `boxes` (measured: docs/RESULTS.md)."""
     shift: int = 0
     """DrQ's random shift (Kostrikov, Yarats, Fergus 2020): every replay batch's frames (obs
     and next obs, each its own offset) are edge-padded by `shift` px and cropped back to their
@@ -113,8 +117,8 @@ PIPELINES: dict[str, Pipeline] = {
         share_encoder=True,
         contrastive=True,
     ),
-    "boxes": detector_pipeline("boxes", "boxes", "boxes"),
-    "boxes-offset": detector_pipeline("boxes-offset", "offset", "offsets"),
+    "boxes": detector_pipeline("boxes", "boxes", "boxes", demo_aim="ray"),
+    "boxes-offset": detector_pipeline("boxes-offset", "offset", "offsets", demo_aim="ray"),
     "pixel": detector_pipeline("pixel", "pixel", "ball_px", demo_aim="ray"),
 }
 
