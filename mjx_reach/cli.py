@@ -72,9 +72,9 @@ class TrainArgs:
     (docs/RESULTS.md)."""
     bc_weight: float | None = None
     """Behaviour cloning of the demo share of every batch (TD3+BC's scale-free weight; needs
-    --demo-mode separate); 0: off. Default off, except 10 for the detector pipelines (boxes,
-    boxes-offset, pixel) with --demo-mode separate, whose demos sweep the ball's camera ray
-    (their measured recipe, with the entropy target it implies, see --target-entropy)."""
+    --demo-mode separate); 0: off. Default off, except 10 with --demo-mode separate for state
+    and the detector pipelines (boxes, boxes-offset, pixel; their demos sweep the ball's camera
+    ray): their measured recipe, with the entropy target it implies (see --target-entropy)."""
     backup_entropy: bool | None = None
     """Entropy bonus in the critic target; default on, except off for --reward sparse (a sparse
     reward with termination on success cannot outweigh the bonus the agent loses by ending)."""

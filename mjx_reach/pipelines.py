@@ -58,6 +58,10 @@ class Pipeline:
     """Where the demonstrator aims (`expert.ExpertConfig.aim`): `ray` for the pipelines whose
     observation fixes the ball's camera ray but not its depth along it (`pixel`,
     `boxes-offset`), and for `boxes` (measured: docs/RESULTS.md)."""
+    clone_demos: bool = False
+    """Demos in their own buffer are cloned by default (`runs.sac_config`: `--bc-weight 10`):
+    the pipelines whose demonstrator is measured to be one a policy of this observation can
+    copy (docs/RESULTS.md). Off for the frame pipelines, not measured there."""
     shift: int = 0
     """DrQ's random shift (Kostrikov, Yarats, Fergus 2020): every replay batch's frames (obs
     and next obs, each its own offset) are edge-padded by `shift` px and cropped back to their
@@ -89,6 +93,7 @@ def detector_pipeline(name: str, mode: str, key: str, demo_aim: str = "ball") ->
         make_encoder=lambda: networks.ConcatEncoder(keys=keys),
         detector_mode=mode,
         demo_aim=demo_aim,
+        clone_demos=True,
     )
 
 
@@ -106,6 +111,7 @@ PIPELINES: dict[str, Pipeline] = {
         obs_keys=networks.STATE_KEYS,
         render=False,
         make_encoder=lambda: networks.ConcatEncoder(keys=networks.STATE_KEYS),
+        clone_demos=True,
     ),
     "image": IMAGE,
     "image-aug": dataclasses.replace(IMAGE, name="image-aug", shift=4),  # DrQ's +-4 px

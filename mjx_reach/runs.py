@@ -45,8 +45,9 @@ docs/RESULTS.md (state 99.9% and pixel 98.7% at 3,000 episodes with 64; sparse s
 The CPU preset keeps its 4 (64 would be 16 times the gradient steps of `python train.py`), and
 the frame pipelines the preset's 16."""
 SPARSE_DEMO_FRACTION = 0.5  # default demo share of every batch with a sparse reward
-RAY_BC_WEIGHT = 10.0
-"""Default behaviour cloning of the ray-sweeping demos (the detector pipelines; separate buffer)."""
+DEMO_BC_WEIGHT = 10.0
+"""Default behaviour cloning of the demos in their own buffer, for the pipelines that clone them
+(`pipelines.Pipeline.clone_demos`: `state` and the detector pipelines)."""
 RUN_DETECTOR = "detector"
 """Where a boxes or pixel run keeps the copy of its frozen detector, inside its run directory: the
 run is then evaluated with the detector it was trained with, wherever the original goes."""
@@ -74,10 +75,11 @@ def sac_config(
     - a sparse reward: `init_alpha` 0.01 and no entropy backup (its reward of 1 per success is
       100x smaller than the continuous bonus; at 0.2 the entropy term outweighs it for the whole
       run, and the bonus lost by ending an episode outweighs the reward);
-    - a pipeline whose demos sweep the ball's camera ray (the detector pipelines) with
-      `separate_demos`: `bc_weight` 10 (cloning them took `pixel` from 51.6% to 98.7% at 3,000
-      episodes; on the true boxes on a CPU, `boxes-offset` from 27.1% to 93.3% and `boxes`
-      from 5.2% to 15.3%, both against the straight reach's demos uncloned);
+    - a pipeline that clones its demos (`Pipeline.clone_demos`: `state` and the detector
+      pipelines, whose demos sweep the ball's camera ray) with `separate_demos`: `bc_weight` 10
+      (cloning took `pixel` from 51.6% to 98.7% at 3,000 episodes; on a CPU, sparse `state`
+      from 45.1% to 99.1%, and on the true boxes `boxes-offset` from 27.1% to 93.3% and
+      `boxes` from 5.2% to 15.3%);
     - `bc_weight` > 0: `target_entropy` -18 (cloning holds the entropy under SAC's usual -6, and
       against that target alpha climbs until the run collapses);
     - a pipeline that stores frames: `buffer_size` at most 1e5 (a 64x64 two-camera frame is
@@ -98,8 +100,8 @@ def sac_config(
     defaults: dict[str, Any] = {}
     if reward == "sparse":
         defaults.update(init_alpha=SPARSE_INIT_ALPHA, backup_entropy=False)
-    if get_pipeline(pipeline).demo_aim == "ray" and separate_demos:
-        defaults["bc_weight"] = RAY_BC_WEIGHT
+    if get_pipeline(pipeline).clone_demos and separate_demos:
+        defaults["bc_weight"] = DEMO_BC_WEIGHT
     if given.get("bc_weight", defaults.get("bc_weight")):
         defaults["target_entropy"] = BC_TARGET_ENTROPY
     if frames:

@@ -182,7 +182,7 @@ def test_behaviour_cloning_lowers_the_entropy_target_unless_given(flags, target)
 def test_pipeline_and_reward_alone_give_their_recipes_and_flags_win():
     pixel = TrainArgs(TrainFlags(pipeline="pixel", detector="det", demos=4, demo_mode="separate"))
     _, _, sac_config = build_configs(pixel)
-    assert sac_config.bc_weight == runs.RAY_BC_WEIGHT
+    assert sac_config.bc_weight == runs.DEMO_BC_WEIGHT
     _, _, sac_config = build_configs(dataclasses.replace(pixel, bc_weight=0.0))
     assert sac_config.bc_weight == 0.0
     sparse = TrainArgs(TrainFlags(demos=4, demo_mode="separate"), reward="sparse")

@@ -68,13 +68,13 @@ def test_pipeline_recipes_are_the_defaults_unless_given(monkeypatch, backend):
     assert runs.sac_config("state", "continuous", "paper") == sac.SACConfig.paper()
     assert runs.sac_config("state", "continuous", updates_per_step=8).updates_per_step == 8
 
-    for pipeline in ("pixel", "boxes", "boxes-offset"):  # their demos sweep the ray
+    for pipeline in ("state", "pixel", "boxes", "boxes-offset"):  # `Pipeline.clone_demos`
         cloned = runs.sac_config(pipeline, "continuous", separate_demos=True)
-        assert cloned.bc_weight == runs.RAY_BC_WEIGHT
+        assert cloned.bc_weight == runs.DEMO_BC_WEIGHT
         assert cloned.target_entropy == runs.BC_TARGET_ENTROPY
     off = runs.sac_config("pixel", "continuous", separate_demos=True, bc_weight=0.0)
     assert off.bc_weight == 0.0 and off.target_entropy is None
-    for pipeline, separate in (("pixel", False), ("state", True), ("curl", True)):
+    for pipeline, separate in (("pixel", False), ("state", False), ("curl", True), ("image", True)):
         assert runs.sac_config(pipeline, "continuous", separate_demos=separate).bc_weight == 0.0
 
     assert runs.demo_fraction("sparse") == runs.SPARSE_DEMO_FRACTION
