@@ -168,8 +168,9 @@ def test_replay_capacity_is_cut_only_where_frames_are_stored(pipeline, capacity)
 @pytest.mark.parametrize(
     ("flags", "target"),
     [
-        ({}, None),
-        ({"bc_weight": 10.0}, runs.BC_TARGET_ENTROPY),
+        ({}, runs.BC_TARGET_ENTROPY),  # state clones its separate demos by default
+        ({"bc_weight": 0.0}, None),
+        ({"bc_weight": 2.0}, runs.BC_TARGET_ENTROPY),
         ({"bc_weight": 10.0, "target_entropy": -9.0}, -9.0),
     ],
 )
