@@ -286,6 +286,7 @@ def restore(
         try:
             restored = manager.restore(step, args=args)
         except Exception as e:
+            _ABORTED_READ_LOG_FILTER.failed.add(str(path / str(step)))
             _retire_dead_loop_leftovers()
             raise corrupt(path, step, manager.all_steps(), "it", e) from e
     finally:
@@ -314,14 +315,23 @@ _READ_ONLY_FILTER = _ReadOnlyNoticeFilter()
 class _AbortedReadLogFilter(logging.Filter):
     """Drops asyncio's "never retrieved" / "destroyed but pending" reports of a failed Orbax
     read's other reads, collected before `_retire_dead_loop_leftovers` can mark them (during the
-    read's own unwinding): their error is the one the CheckpointError reports."""
+    read's own unwinding): their error is the one the CheckpointError reports. A read is known by
+    its coroutine's name or, for tasks asyncio names after its own wrappers (`_wrap_awaitable`
+    around a TensorStore future), by an error naming a checkpoint whose read failed (`failed`)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.failed: set[str] = set()
 
     def filter(self, record: logging.LogRecord) -> bool:
         message = record.getMessage()
         leftover = message.startswith(
             ("Task exception was never retrieved", "Task was destroyed but it is pending")
         )
-        return not (leftover and any(name in message for name in _ORBAX_READS))
+        if not leftover or any(name in message for name in _ORBAX_READS):
+            return not leftover
+        error = str(record.exc_info[1]) if record.exc_info else ""
+        return not any(path in error for path in self.failed)
 
 
 _ORBAX_READS = ("async_deserialize", "_read_array_index_and_device_put")
