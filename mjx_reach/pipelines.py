@@ -60,8 +60,8 @@ class Pipeline:
     `boxes-offset`), and for `boxes` (measured: docs/RESULTS.md)."""
     clone_demos: bool = False
     """Demos in their own buffer are cloned by default (`runs.sac_config`: `--bc-weight 10`):
-    the pipelines whose demonstrator is measured to be one a policy of this observation can
-    copy (docs/RESULTS.md). Off for the frame pipelines, not measured there."""
+    on where cloning was measured to lift the pipeline (docs/RESULTS.md: `state`, the detector
+    pipelines); off for the frame pipelines, not measured there."""
     shift: int = 0
     """DrQ's random shift (Kostrikov, Yarats, Fergus 2020): every replay batch's frames (obs
     and next obs, each its own offset) are edge-padded by `shift` px and cropped back to their
@@ -83,8 +83,9 @@ def make_image_encoder() -> networks.PixelStateEncoder:
     )
 
 
-def detector_pipeline(name: str, mode: str, key: str, demo_aim: str = "ball") -> Pipeline:
-    """A detector pipeline: the joint angles and the detector's `key` entry, concatenated."""
+def detector_pipeline(name: str, mode: str, key: str) -> Pipeline:
+    """A detector pipeline: the joint angles and the detector's `key` entry, concatenated; its
+    demos sweep the ball's camera ray and are cloned."""
     keys = ("joints", key)
     return Pipeline(
         name=name,
@@ -92,7 +93,7 @@ def detector_pipeline(name: str, mode: str, key: str, demo_aim: str = "ball") ->
         render=True,
         make_encoder=lambda: networks.ConcatEncoder(keys=keys),
         detector_mode=mode,
-        demo_aim=demo_aim,
+        demo_aim="ray",
         clone_demos=True,
     )
 
@@ -123,9 +124,9 @@ PIPELINES: dict[str, Pipeline] = {
         share_encoder=True,
         contrastive=True,
     ),
-    "boxes": detector_pipeline("boxes", "boxes", "boxes", demo_aim="ray"),
-    "boxes-offset": detector_pipeline("boxes-offset", "offset", "offsets", demo_aim="ray"),
-    "pixel": detector_pipeline("pixel", "pixel", "ball_px", demo_aim="ray"),
+    "boxes": detector_pipeline("boxes", "boxes", "boxes"),
+    "boxes-offset": detector_pipeline("boxes-offset", "offset", "offsets"),
+    "pixel": detector_pipeline("pixel", "pixel", "ball_px"),
 }
 
 
