@@ -328,8 +328,10 @@ class _AbortedReadLogFilter(logging.Filter):
         leftover = message.startswith(
             ("Task exception was never retrieved", "Task was destroyed but it is pending")
         )
-        if not leftover or any(name in message for name in _ORBAX_READS):
-            return not leftover
+        if not leftover:
+            return True
+        if any(name in message for name in _ORBAX_READS):
+            return False
         error = str(record.exc_info[1]) if record.exc_info else ""
         return not any(path in error for path in self.failed)
 
