@@ -42,6 +42,32 @@ def time_epoch(trainer: training.Trainer, repeats: int) -> float:
     return best
 
 
+def make_trainer(
+    pipeline: str,
+    num_envs: int,
+    steps: int,
+    config: sac.SACConfig,
+    env_config: EnvConfig,
+    compute_dtype: str = "float32",
+) -> training.Trainer:
+    """The `Trainer` of one epoch of `steps` env steps, as train.py builds it."""
+    train_config = training.TrainConfig(pipeline=pipeline, num_envs=num_envs, steps_per_epoch=steps)
+    curl_config = curl.CurlConfig(compute_dtype=compute_dtype)
+    return training.Trainer(train_config, env_config, config, curl_config)
+
+
+def warm_sac_config(
+    batch_size: int, updates_per_step: int, steps: int, num_envs: int
+) -> sac.SACConfig:
+    """SAC settings whose updates start once the compile epoch has filled the replay."""
+    return sac.SACConfig(
+        batch_size=batch_size,
+        updates_per_step=updates_per_step,
+        buffer_size=max(100_000, 4 * steps * num_envs),
+        min_replay_size=steps * num_envs,
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--pipeline", choices=("image", "curl"), default="curl")
@@ -61,20 +87,13 @@ def main() -> None:
     args = parser.parse_args()
     backend = args.render_backend or ("pallas" if jax.default_backend() == "gpu" else "jax")
     env_config = EnvConfig(image_size=args.image_size, render_backend=backend)
-    sac_config = sac.SACConfig(
-        batch_size=args.batch_size,
-        updates_per_step=args.updates_per_step,
-        buffer_size=max(100_000, 4 * args.steps * args.num_envs),
-        min_replay_size=args.steps * args.num_envs,  # warm after the compile epoch
-    )
+    sac_config = warm_sac_config(args.batch_size, args.updates_per_step, args.steps, args.num_envs)
     cold = dataclasses.replace(sac_config, min_replay_size=10**9)  # never updates
 
     def trainer(pipeline: str, config: sac.SACConfig) -> training.Trainer:
-        train_config = training.TrainConfig(
-            pipeline=pipeline, num_envs=args.num_envs, steps_per_epoch=args.steps
+        return make_trainer(
+            pipeline, args.num_envs, args.steps, config, env_config, args.compute_dtype
         )
-        curl_config = curl.CurlConfig(compute_dtype=args.compute_dtype)
-        return training.Trainer(train_config, env_config, config, curl_config)
 
     t = {
         "A": time_epoch(trainer("state", cold), args.repeats),
