@@ -54,8 +54,10 @@ class TrainArgs:
     """Fresh episodes of the greedy policy (tanh of the mean action, what `train.py eval` and
     `export` run) scored at the end of the run, beside the training success of the sampled
     policy; 0: none."""
-    preset: Literal["default", "paper"] = "default"
-    """SAC hyperparameters: default (tuned for many envs) or paper (the paper's table)."""
+    preset: runs.SACPreset = "default"
+    """SAC hyperparameters: default (tuned for many envs; smaller on a CPU: batch 256, 4 updates
+    per env step, 5,000 transitions before the first), gpu (the GPU's default on any device,
+    so a CPU run computes what a GPU run does, slowly) or paper (the paper's table)."""
     batch_size: int | None = None
     """Override the preset's batch size."""
     updates_per_step: int | None = None

@@ -53,6 +53,12 @@ RUN_DETECTOR = "detector"
 run is then evaluated with the detector it was trained with, wherever the original goes."""
 
 
+SACPreset = Literal["default", "gpu", "paper"]
+"""SAC presets: `default` is the GPU's on a GPU and the smaller CPU one on a CPU; `gpu` is the
+GPU's on any device (a CPU run of it computes what a GPU run of the same flags does, slowly);
+`paper` is the paper's table."""
+
+
 def default_sac_config() -> sac.SACConfig:
     """The default preset, made smaller on a CPU so `python train.py` learns in minutes there."""
     if jax.default_backend() == "cpu":
@@ -60,16 +66,22 @@ def default_sac_config() -> sac.SACConfig:
     return sac.SACConfig()
 
 
+def _gpu_recipe(preset: SACPreset) -> bool:
+    """Whether the preset is the GPU's (`gpu`, or `default` on a GPU)."""
+    return preset == "gpu" or (preset == "default" and jax.default_backend() == "gpu")
+
+
 def sac_config(
     pipeline: str,
     reward: str,
-    preset: Literal["default", "paper"] = "default",
+    preset: SACPreset = "default",
     separate_demos: bool = False,
     **overrides: Any,
 ) -> sac.SACConfig:
     """The SAC settings of a run of `pipeline` with `reward`.
 
-    The preset (`default_sac_config()` or `SACConfig.paper()`), with these measured defaults
+    The preset (`default_sac_config()`, the GPU's `SACConfig()` or `SACConfig.paper()`), with
+    these measured defaults
     unless `overrides` sets the field (None values count as not set):
 
     - a sparse reward: `init_alpha` 0.01 and no entropy backup (its reward of 1 per success is
@@ -84,17 +96,20 @@ def sac_config(
       against that target alpha climbs until the run collapses);
     - a pipeline that stores frames: `buffer_size` at most 1e5 (a 64x64 two-camera frame is
       24.6 kB: 2.5 GB);
-    - the default preset on a GPU, a pipeline that stores no frames: `updates_per_step` of
-      `GPU_UPDATES_PER_STEP`.
+    - the GPU's preset (`gpu`, or `default` on a GPU), a pipeline that stores no frames:
+      `updates_per_step` of `GPU_UPDATES_PER_STEP`.
 
     Args:
         pipeline, reward: as `TrainConfig.pipeline` and `EnvConfig.reward`.
-        preset: "default" or "paper".
+        preset: "default", "gpu" or "paper" (`SACPreset`).
         separate_demos: the run has demos in their own buffer (`TrainConfig.demo_mode`
             "separate"), which cloning needs.
         **overrides: `SACConfig` fields.
     """
-    base = sac.SACConfig.paper() if preset == "paper" else default_sac_config()
+    if preset == "paper":
+        base = sac.SACConfig.paper()
+    else:
+        base = sac.SACConfig() if _gpu_recipe(preset) else default_sac_config()
     given = {k: v for k, v in overrides.items() if v is not None}
     frames = "pixels" in get_pipeline(pipeline).obs_keys
     defaults: dict[str, Any] = {}
@@ -107,7 +122,7 @@ def sac_config(
     if frames:
         # The detector pipelines render too, but store 8 to 16 floats a step: the preset's.
         defaults["buffer_size"] = min(base.buffer_size, PIXEL_BUFFER_SIZE)
-    elif preset == "default" and jax.default_backend() == "gpu":
+    elif _gpu_recipe(preset):
         defaults["updates_per_step"] = GPU_UPDATES_PER_STEP[reward]
     return dataclasses.replace(base, **{**defaults, **given})
 

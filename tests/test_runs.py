@@ -28,6 +28,20 @@ def test_paper_preset_keeps_its_table_but_caps_pixel_replay():
     assert capped.buffer_size == min(paper.buffer_size, runs.PIXEL_BUFFER_SIZE)
 
 
+@pytest.mark.parametrize("pipeline", ["state", "pixel", "curl"])
+@pytest.mark.parametrize("reward", ["continuous", "sparse"])
+def test_gpu_preset_is_what_a_gpu_resolves_on_any_device(monkeypatch, pipeline, reward):
+    """`--preset gpu` on a CPU gives the settings `--preset default` gives on a GPU, so a CPU run
+    can compute what a GPU run of the same flags does."""
+    for separate in (False, True):
+        on_cpu = runs.sac_config(pipeline, reward, "gpu", separate)
+        monkeypatch.setattr(runs.jax, "default_backend", lambda: "gpu")
+        assert on_cpu == runs.sac_config(pipeline, reward, "default", separate)
+        monkeypatch.undo()
+    assert runs.sac_config(pipeline, reward, "gpu").batch_size == sac.SACConfig().batch_size
+    assert runs.sac_config(pipeline, reward).batch_size == runs.default_sac_config().batch_size
+
+
 @pytest.mark.parametrize(
     "train_config",
     [
