@@ -323,7 +323,7 @@ class ReachEnv:
         )
         # mjx.step leaves poses one substep behind the integrated qpos: bring sites, geoms and
         # cameras up to date so rewards, frames and joint angles describe the same instant.
-        data = mjx.camlight(self.mjx_model, mjx.kinematics(self.mjx_model, data))
+        data = pose(self.mjx_model, data)
         # The step count lives in `data.time`, so an auto-reset that restores `data` restarts it;
         # snapped to the control grid, so float32 rounding cannot build up over an episode.
         step = self._step_of(state.data) + 1
@@ -428,6 +428,14 @@ def posed_data(
     `camlight`), no dynamics."""
     data = mjx.make_data(mjx_model)
     data = data.replace(qpos=qpos, mocap_pos=data.mocap_pos.at[mocap].set(ball))
+    return pose(mjx_model, data)
+
+
+@jax.jit
+def pose(mjx_model: mjx.Model, data: mjx.Data) -> mjx.Data:
+    """`data` with body, site, geom and camera poses computed from its qpos and mocap poses
+    (`kinematics` + `camlight`). Jitted so that a program calling it more than once (after the
+    step's substeps, in the reset of the step's auto-reset) traces MJX's kinematics once."""
     return mjx.camlight(mjx_model, mjx.kinematics(mjx_model, data))
 
 

@@ -46,6 +46,7 @@ from mjx_reach.env import (
     VELOCITY_LIMITS,
     ReachEnv,
     State,
+    pose,
 )
 from mjx_reach.vec_env import VecEnv, VecReachEnv
 
@@ -185,8 +186,7 @@ def expert_action(env: ReachEnv, state: State, config: ExpertConfig = ExpertConf
 
     # `mjx.jac` needs `cdof`/`subtree_com`, which `env.step` does not refresh after its last
     # substep; recomputing from qpos makes the action a function of qpos and the target alone.
-    d = mjx.kinematics(env.mjx_model, state.data)
-    d = mjx.com_pos(env.mjx_model, d)
+    d = mjx.com_pos(env.mjx_model, pose(env.mjx_model, state.data))
     tip = d.site_xpos[tip_id]
     jacp, jacr = mjx.jac(env.mjx_model, d, tip, head_id)  # (nv, 3) each
     jp = jacp[qvel_adr].T  # (3, 6)

@@ -356,6 +356,7 @@ class Trainer:
                 state.buffer, state.demo_buffer, key, shape, cfg.demo_fraction
             )
 
+        @jax.jit  # traced once: `skip` takes its metrics' shapes from the same trace
         def learn(state: TrainState, key: jax.Array):
             batch_key, update_key = jax.random.split(key)
             batch = sample(state, batch_key)
