@@ -283,10 +283,11 @@ def restore(
         args = ocp.args.Composite(
             state=ocp.args.StandardRestore(target), config=ocp.args.JsonRestore()
         )
+        # Recorded before the read: its other reads can be reported while its failure unwinds.
+        _ABORTED_READ_LOG_FILTER.read.add(str(path / str(step)))
         try:
             restored = manager.restore(step, args=args)
         except Exception as e:
-            _ABORTED_READ_LOG_FILTER.failed.add(str(path / str(step)))
             _retire_dead_loop_leftovers()
             raise corrupt(path, step, manager.all_steps(), "it", e) from e
     finally:
@@ -317,11 +318,12 @@ class _AbortedReadLogFilter(logging.Filter):
     read's other reads, collected before `_retire_dead_loop_leftovers` can mark them (during the
     read's own unwinding): their error is the one the CheckpointError reports. A read is known by
     its coroutine's name or, for tasks asyncio names after its own wrappers (`_wrap_awaitable`
-    around a TensorStore future), by an error naming a checkpoint whose read failed (`failed`)."""
+    around a TensorStore future), by an error naming a checkpoint this process reads (`read`,
+    recorded before the read starts: the reports can come before its error is raised)."""
 
     def __init__(self) -> None:
         super().__init__()
-        self.failed: set[str] = set()
+        self.read: set[str] = set()
 
     def filter(self, record: logging.LogRecord) -> bool:
         message = record.getMessage()
@@ -333,7 +335,7 @@ class _AbortedReadLogFilter(logging.Filter):
         if any(name in message for name in _ORBAX_READS):
             return False
         error = str(record.exc_info[1]) if record.exc_info else ""
-        return not any(path in error for path in self.failed)
+        return not any(path in error for path in self.read)
 
 
 _ORBAX_READS = ("async_deserialize", "_read_array_index_and_device_put")

@@ -331,14 +331,14 @@ def test_asyncio_reports_of_a_failed_orbax_read_are_dropped_and_others_kept(capl
     async def other():
         raise ValueError("a real bug")
 
-    failed = "/runs/x/checkpoints/5"  # a checkpoint whose read failed (`restore` records it)
+    failed = "/runs/x/checkpoints/5"  # a checkpoint being read (`restore` records it first)
 
     async def wrapped_read():  # asyncio names such a task after its wrapper, not Orbax's read
         raise ValueError(f'OUT_OF_RANGE: reading "{failed}/state/d/0"')
 
     asyncio_logger = logging.getLogger("asyncio")
     asyncio_logger.addFilter(checkpoint._ABORTED_READ_LOG_FILTER)
-    checkpoint._ABORTED_READ_LOG_FILTER.failed.add(failed)
+    checkpoint._ABORTED_READ_LOG_FILTER.read.add(failed)
     try:
         loop = asyncio.new_event_loop()
         tasks = [
@@ -353,6 +353,6 @@ def test_asyncio_reports_of_a_failed_orbax_read_are_dropped_and_others_kept(capl
             gc.collect()
     finally:
         asyncio_logger.removeFilter(checkpoint._ABORTED_READ_LOG_FILTER)
-        checkpoint._ABORTED_READ_LOG_FILTER.failed.discard(failed)
+        checkpoint._ABORTED_READ_LOG_FILTER.read.discard(failed)
     reports = [r.getMessage() for r in caplog.records if r.name == "asyncio"]
     assert len(reports) == 1 and "other()" in reports[0], reports
