@@ -284,12 +284,15 @@ def restore(
             state=ocp.args.StandardRestore(target), config=ocp.args.JsonRestore()
         )
         # Recorded before the read: its other reads can be reported while its failure unwinds.
-        _ABORTED_READ_LOG_FILTER.read.add(str(path / str(step)))
+        read = str(path / str(step))
+        _ABORTED_READ_LOG_FILTER.read.add(read)
         try:
             restored = manager.restore(step, args=args)
         except Exception as e:
             _retire_dead_loop_leftovers()
             raise corrupt(path, step, manager.all_steps(), "it", e) from e
+        else:  # A read that succeeded leaves no reports behind: the set keeps only failed ones.
+            _ABORTED_READ_LOG_FILTER.read.discard(read)
     finally:
         manager.close()
     state = _fill_empty(full_target, jax.tree.map(_rewrap_key, target, restored.state))

@@ -106,10 +106,7 @@ def sac_config(
             "separate"), which cloning needs.
         **overrides: `SACConfig` fields.
     """
-    if preset == "paper":
-        base = sac.SACConfig.paper()
-    else:
-        base = sac.SACConfig() if _gpu_recipe(preset) else default_sac_config()
+    base = {"paper": sac.SACConfig.paper, "gpu": sac.SACConfig}.get(preset, default_sac_config)()
     given = {k: v for k, v in overrides.items() if v is not None}
     frames = "pixels" in get_pipeline(pipeline).obs_keys
     defaults: dict[str, Any] = {}
