@@ -128,6 +128,8 @@ def test_restore_older_step_and_load_config(saved):
     assert load_config(directory) == CONFIG
     assert load_config(directory, step=10) == CONFIG
     assert latest_step(directory) == 20
+    # Only a failed read's path is kept (to drop its leftover reports): not those that succeeded.
+    assert not any(str(directory) in read for read in checkpoint._ABORTED_READ_LOG_FILTER.read)
 
 
 def test_keep_n_and_latest_step(tmp_path):
