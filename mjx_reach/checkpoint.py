@@ -291,7 +291,7 @@ def restore(
         except Exception as e:
             _retire_dead_loop_leftovers()
             raise corrupt(path, step, manager.all_steps(), "it", e) from e
-        else:  # A read that succeeded leaves no reports behind: the set keeps only failed ones.
+        else:  # a read that succeeded leaves no reports behind
             _ABORTED_READ_LOG_FILTER.read.discard(read)
     finally:
         manager.close()
@@ -321,8 +321,9 @@ class _AbortedReadLogFilter(logging.Filter):
     read's other reads, collected before `_retire_dead_loop_leftovers` can mark them (during the
     read's own unwinding): their error is the one the CheckpointError reports. A read is known by
     its coroutine's name or, for tasks asyncio names after its own wrappers (`_wrap_awaitable`
-    around a TensorStore future), by an error naming a checkpoint this process reads (`read`,
-    recorded before the read starts: the reports can come before its error is raised)."""
+    around a TensorStore future), by an error naming a checkpoint whose read is under way or
+    failed (`read`: recorded before the read starts, since the reports can come before its error
+    is raised, and dropped once it succeeds)."""
 
     def __init__(self) -> None:
         super().__init__()
