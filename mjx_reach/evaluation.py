@@ -3,8 +3,9 @@
 A policy is anything with Brax's signature `(obs, key) -> (action, extras)`: the project's SAC
 (`sac.make_policy`) or a Brax-trained one (`make_policy(params, deterministic=True)` of
 `brax.training.agents.ppo.train`), so both are scored by the same success metric.
-`evaluate_agent` scores a run's SAC agent on its own pipeline, and `greedy_evaluation` every seed's
-agent of a run: `train.py eval` and the greedy evaluation at the end of every training run.
+`evaluate_agents` scores a run's SAC agents (one a seed) on its own pipeline, and
+`greedy_evaluation` every seed's greedy policy: `train.py eval` and the greedy evaluation at the
+end of every training run.
 """
 
 from __future__ import annotations
@@ -27,7 +28,8 @@ EVAL_SEED = 1_000_003
 apart from every training seed, and the same for all of them, so runs are compared on the same
 episodes."""
 MAX_EVAL_ENVS = 1_000
-"""Envs stepped together by `evaluate_agent`; more episodes run as several batches in turn."""
+"""Envs a seed stepped together by `evaluate_agents`; more episodes run as several batches in
+turn."""
 
 Policy = Callable[[dict[str, jax.Array], jax.Array], tuple[jax.Array, Any]]
 """`(obs, key) -> (action (num_envs, 6) in [-1, 1], extras)` on a batch of observations."""
@@ -41,14 +43,17 @@ class EvalResult:
 
 
 def make_evaluate(
-    vec: VecEnv, policy: Policy, record_frames: bool = False
+    vec: VecEnv, policy: Policy, record_frames: bool = False, copies: int = 1
 ) -> Callable[[jax.Array], dict[str, jax.Array]]:
     """`evaluate(key)`: one episode in each of `vec`'s envs, acting with `policy`.
 
     `vec` is the batched env (`VecReachEnv`, or the detector pipelines' `DetectorObsEnv`);
-    `policy` sees its whole `obs` dict. Returns per env: `reached` (within eps at some step),
-    `final_distance` (m, at the episode's last state) and, with `record_frames` (the env must
-    render, in the project's layout), `pixels` (T, num_envs, 2, H, W, 3) of the episode.
+    `policy` sees its whole `obs` dict. With `copies` > 1 the envs are `copies` blocks that play
+    the same episodes (env `i` of every block starts as env `i` of the first): one batch scores
+    several policies (a run's seeds) on the same episodes. Returns per env: `reached` (within eps
+    at some step), `final_distance` (m, at the episode's last state) and, with `record_frames`
+    (the env must render, in the project's layout), `pixels` (T, num_envs, 2, H, W, 3) of the
+    episode.
     """
     env, num_envs = vec.env, vec.num_envs
     if record_frames and (not env.config.render or env.config.brax):
@@ -73,7 +78,7 @@ def make_evaluate(
 
         # The first step resets every env to `vec.reset(key)`'s episodes: the program compiles
         # the env's step alone, not a reset beside it (`vec_env.reset_by_step`).
-        state = reset_by_step(vec, key)
+        state = reset_by_step(vec, key, copies)
         zeros = jnp.zeros((num_envs,), jnp.float32)
         init = (state, jnp.zeros((num_envs,), bool), zeros, zeros)
         (_, _, reached, distance), frames = jax.lax.scan(step, init, jnp.arange(-1, length))
@@ -105,22 +110,26 @@ def eval_envs(episodes: int) -> int:
     return -(-min(episodes, MAX_EVAL_ENVS) // split) * split
 
 
-def evaluate_agent(
+def evaluate_agents(
     trainer: training.Trainer,
-    agent: sac.SACState,
+    agents: sac.SACState,
     episodes: int,
     key: jax.Array,
     deterministic: bool = True,
 ) -> dict[str, jax.Array]:
-    """`agent`'s success over `episodes` fresh episodes of `trainer`'s pipeline (pure).
+    """The success of every seed's agent (`agents` has the seed axis) over the same `episodes`
+    fresh episodes of `trainer`'s pipeline (pure).
 
-    The episodes run in batches of at most `MAX_EVAL_ENVS` envs, one after the other (one
-    `lax.map`), so jit it with `trainer`, `episodes` and `deterministic` closed over, and vmap it
-    over `agent` and `key` (seeds) as it is.
+    The seeds' envs are stepped as one batch (`make_evaluate`'s `copies`, the seed axis outermost)
+    and only the actor is mapped over the seeds (`training.over_seeds`, as the run's epoch is):
+    vmapping the whole episode over the seeds, the env included, took about 3x as long to trace
+    (2 seeds at the CPU tests' shapes: 17-21 s against 6 s).
+    The episodes run in batches of at most `MAX_EVAL_ENVS` envs a seed, one after the other (one
+    `lax.map`), so jit it with `trainer`, `episodes` and `deterministic` closed over.
 
     Args:
         trainer: the run's trainer (its env, pipeline and, for boxes and pixel, detector).
-        agent: the SAC state to act with.
+        agents: the SAC states to act with, a leading axis of `trainer.config.seeds`.
         episodes: evaluation episodes, >= 1.
         key: PRNG key of the episodes (balls, initial poses, sampled actions).
         deterministic: act with tanh(mean) (greedy, the default) or sample the policy as in
@@ -128,23 +137,38 @@ def evaluate_agent(
 
     Returns:
         `eval/success_rate` (share of episodes within the ball radius at some step) and
-        `eval/final_distance` (mean tip-ball distance at the episode's end, m), both ().
+        `eval/final_distance` (mean tip-ball distance at the episode's end, m), each (seeds,).
     """
-    num_envs = eval_envs(episodes)
-    policy = sac.make_policy(agent, trainer.pipeline.obs_keys, deterministic)
-    evaluate = make_evaluate(trainer.make_vec(num_envs), policy)
+    seeds, num_envs = trainer.config.seeds, eval_envs(episodes)
+    obs_keys = trainer.pipeline.obs_keys
+
+    def policy(obs: dict[str, jax.Array], key: jax.Array) -> tuple[jax.Array, dict[str, Any]]:
+        def act(agent: sac.SACState, obs: dict[str, jax.Array]) -> jax.Array:
+            return sac.make_policy(agent, obs_keys, deterministic)(obs, key)[0]
+
+        per_seed = jax.tree.map(lambda x: x.reshape(seeds, num_envs, *x.shape[1:]), obs)
+        actions = training.over_seeds(act, seeds, trainer.seeds_batched)(agents, per_seed)
+        return actions.reshape(seeds * num_envs, -1), {}
+
+    vec = trainer.make_vec(seeds * num_envs)
+    evaluate = make_evaluate(vec, policy, copies=seeds)
     keys = jax.random.split(key, math.ceil(episodes / num_envs))
-    out = jax.lax.map(evaluate, keys)  # (batches, num_envs) each
+    out = jax.lax.map(evaluate, keys)  # (batches, seeds * num_envs) each
+
+    def per_seed_mean(x: jax.Array) -> jax.Array:
+        x = x.reshape(len(keys), seeds, num_envs).swapaxes(0, 1).reshape(seeds, -1)
+        return jnp.mean(x[:, :episodes], axis=1)
+
     return {
-        "eval/success_rate": jnp.mean(out["reached"].reshape(-1)[:episodes]),
-        "eval/final_distance": jnp.mean(out["final_distance"].reshape(-1)[:episodes]),
+        "eval/success_rate": per_seed_mean(out["reached"]),
+        "eval/final_distance": per_seed_mean(out["final_distance"]),
     }
 
 
 def greedy_evaluation(
     trainer: training.Trainer, agents: sac.SACState, episodes: int, key: jax.Array
 ) -> dict[str, np.ndarray]:
-    """`evaluate_agent` of the greedy policy of every seed's agent (`agents` has the seed axis),
+    """`evaluate_agents` of the greedy policy of every seed's agent (`agents` has the seed axis),
     on the same episodes; compiled with the agents as an argument (not constants baked into the
     program). Host arrays, one value per seed."""
 
@@ -158,7 +182,7 @@ def greedy_program(
     """`jit(agents) -> {eval/success_rate, eval/final_distance}`, one value per seed, of
     `greedy_evaluation` (not yet compiled: `.lower(shapes).compile()` compiles it ahead)."""
 
-    def one(agent: sac.SACState) -> dict[str, jax.Array]:
-        return evaluate_agent(trainer, agent, episodes, key)
+    def greedy(agents: sac.SACState) -> dict[str, jax.Array]:
+        return evaluate_agents(trainer, agents, episodes, key)
 
-    return jax.jit(training.over_seeds(one, trainer.config.seeds, trainer.seeds_batched))
+    return jax.jit(greedy)

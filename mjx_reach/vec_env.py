@@ -107,11 +107,14 @@ def reset_next(state: State, keys: jax.Array, where: jax.Array | bool = True) ->
     return state.replace(done=done, info={**state.info, "rng": rng})
 
 
-def reset_by_step(vec: VecEnv, key: jax.Array) -> State:
+def reset_by_step(vec: VecEnv, key: jax.Array, copies: int = 1) -> State:
     """A state of `vec.reset(key)`'s shapes whose next `vec.step` gives `vec.reset(key)`'s state
-    (to float rounding: another program); nothing is computed for it but the reset keys."""
+    (to float rounding: another program); nothing is computed for it but the reset keys. With
+    `copies` > 1 the envs are that many blocks of the same episodes: each block starts as the
+    first `vec.num_envs // copies` envs of a `vec` that size would."""
     placeholder = _zeros(jax.eval_shape(vec.reset, key), key)
-    return reset_next(placeholder, jax.random.split(key, vec.num_envs))
+    keys = jax.random.split(key, vec.num_envs // copies)
+    return reset_next(placeholder, jnp.tile(keys, copies) if copies > 1 else keys)
 
 
 def _zeros(shapes: T, key: jax.Array) -> T:

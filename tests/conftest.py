@@ -6,12 +6,21 @@ test can check that it did not make them recompile.
 """
 
 import os
+import shutil
 import subprocess
 import sys
+import tempfile
+from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "osmesa")  # headless MuJoCo renderer; read when mujoco loads
-# In-process runs leave the user's compile cache alone; test_compile_cache runs its own.
-os.environ["MJX_REACH_COMPILE_CACHE"] = "off"
+# One compile cache for the whole run, not the user's: the controller makes it, and the xdist
+# workers and the train.py processes they start inherit it, so a program compiled by one test is
+# loaded by every other that builds the same one (test_cli's tiny run is test_faults' and a
+# table1 cell's). Removed when the run ends; test_compile_cache's runs name their own.
+_SUITE_CACHE = "MJX_REACH_SUITE_COMPILE_CACHE"
+if _SUITE_CACHE not in os.environ:
+    os.environ[_SUITE_CACHE] = tempfile.mkdtemp(prefix="mjx_reach_suite_cache_")
+os.environ["MJX_REACH_COMPILE_CACHE"] = os.environ[_SUITE_CACHE]
 # XLA's lowest backend optimisation level for every compile, in the test process and the
 # train.py subprocesses that inherit it: it about halves a CPU compile, most of the suite's cost.
 # Tests that compare two programs' outputs bit for bit pin their programs' level (test_randomize).
@@ -22,8 +31,12 @@ os.environ["XLA_FLAGS"] = (
 import pytest  # noqa: E402
 from jit_count import CountingJit  # noqa: E402
 
-from mjx_reach.env import EnvConfig, ReachEnv
-from mjx_reach.vec_env import VecReachEnv
+from mjx_reach import compilation  # noqa: E402
+from mjx_reach.env import EnvConfig, ReachEnv  # noqa: E402
+from mjx_reach.vec_env import VecReachEnv  # noqa: E402
+
+# Before the first compile: JAX decides once per process whether it uses the cache.
+compilation.enable_cache(Path(os.environ[_SUITE_CACHE]))
 
 NUM_ENVS = 4
 
@@ -79,6 +92,11 @@ def pytest_configure(config: pytest.Config) -> None:
             "driver is present; or deselect these tests with -m 'not mujoco_gl'",
             returncode=pytest.ExitCode.USAGE_ERROR,
         )
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    if not hasattr(config, "workerinput"):  # the controller, once every worker is done
+        shutil.rmtree(os.environ[_SUITE_CACHE], ignore_errors=True)
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:

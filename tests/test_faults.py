@@ -3,8 +3,9 @@ a finished run resumed, flags that contradict the saved run, an unwritable --log
 
 One tiny CLI run (2 envs, epochs of 50 steps, a checkpoint per epoch) is shared; copies of it
 are damaged. Where the terminal or a kill matters `train.py` runs in a subprocess (the asyncio
-leftovers of an aborted Orbax read would print there); those runs share a compile cache, so the
-tiny run's programs are compiled once for the killed run and its resume too.
+leftovers of an aborted Orbax read would print there). The tiny run builds test_cli's programs
+(episodes, seeds and checkpoints are not in them), so through the suite's compile cache
+(conftest) they are compiled once for both files, the killed run and its resume.
 """
 
 from __future__ import annotations
@@ -24,10 +25,11 @@ import numpy as np
 import pytest
 from test_cli import ROOT, assert_user_error, cli, train
 
-from mjx_reach import checkpoint, compilation, runs, training
+from mjx_reach import checkpoint, runs, training
 
 TINY = [
     "--num-envs", "2",
+    "--seeds", "2",
     "--episodes", "4",
     "--steps-per-epoch", "50",
     "--batch-size", "8",
@@ -45,17 +47,11 @@ def _in_tmp_path(tmp_path, monkeypatch):
 
 
 @pytest.fixture(scope="module")
-def cache(tmp_path_factory) -> Path:
-    """The compile cache of this module's `train.py` subprocesses."""
-    return tmp_path_factory.mktemp("compile_cache")
-
-
-@pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory, cache) -> Path:
-    """A finished tiny CLI run of 4 episodes (2 envs, epochs of 50 steps), a checkpoint each
-    epoch, all kept."""
+def tiny_run(tmp_path_factory) -> Path:
+    """A finished tiny CLI run of 2 seeds and 4 episodes (2 envs, epochs of 50 steps), a
+    checkpoint each epoch, all kept."""
     logdir = tmp_path_factory.mktemp("faults") / "run"
-    result = _train_py(*TINY, "--logdir", logdir, cache=cache)
+    result = _train_py(*TINY, "--logdir", logdir)
     assert result.returncode == 0, result.stderr[-2000:]
     return logdir
 
@@ -85,15 +81,16 @@ def _scramble_manifest(state: Path) -> None:
     manifest.write_bytes(np.random.default_rng(0).bytes(manifest.stat().st_size))
 
 
-def _env(cache: Path) -> dict[str, str]:
-    env = {k: v for k, v in os.environ.items() if k != train.DEBUG_VARIABLE}
-    return {**env, compilation.CACHE_ENV: str(cache)}
+def _env() -> dict[str, str]:
+    """The test process's environment (the suite's compile cache included), without the
+    traceback switch."""
+    return {k: v for k, v in os.environ.items() if k != train.DEBUG_VARIABLE}
 
 
-def _train_py(*argv: str | Path, cache: Path) -> subprocess.CompletedProcess:
+def _train_py(*argv: str | Path) -> subprocess.CompletedProcess:
     command = [sys.executable, str(ROOT / "train.py"), *map(str, argv)]
     return subprocess.run(
-        command, cwd=ROOT, env=_env(cache), capture_output=True, text=True, timeout=900
+        command, cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=900
     )
 
 
@@ -107,16 +104,14 @@ def _train_py(*argv: str | Path, cache: Path) -> subprocess.CompletedProcess:
         ),
     ],
 )
-def test_corrupt_checkpoint_is_one_line_and_left_as_it_was(
-    tiny_run, cache, tmp_path, damage, command
-):
+def test_corrupt_checkpoint_is_one_line_and_left_as_it_was(tiny_run, tmp_path, damage, command):
     run, state = _copy(tiny_run, tmp_path / "run")
     damage(state)
     before = {p: p.read_bytes() for p in run.rglob("*") if p.is_file()}
     if command == "eval":
-        result = _train_py("eval", "--checkpoint", run, "--episodes", "2", cache=cache)
+        result = _train_py("eval", "--checkpoint", run, "--episodes", "2")
     else:
-        result = _train_py("--resume", "--logdir", run, cache=cache)
+        result = _train_py("--resume", "--logdir", run)
 
     assert result.returncode == 2, result.stderr[-2000:]
     lines = result.stderr.strip().splitlines()
@@ -143,13 +138,13 @@ def _raw(tree):
     return jax.tree.map(lambda x: jax.random.key_data(x) if is_key(x) else x, tree)
 
 
-def test_killed_run_resumes_to_the_uninterrupted_state(tiny_run, cache, tmp_path):
+def test_killed_run_resumes_to_the_uninterrupted_state(tiny_run, tmp_path):
     logdir = tmp_path / "killed"
     first = checkpoint.checkpoint_dir(logdir) / "1"
     proc = subprocess.Popen(
         [sys.executable, str(ROOT / "train.py"), *TINY, "--logdir", str(logdir)],
         cwd=ROOT,
-        env=_env(cache),
+        env=_env(),
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )
@@ -161,7 +156,7 @@ def test_killed_run_resumes_to_the_uninterrupted_state(tiny_run, cache, tmp_path
         proc.wait(timeout=900)
     assert first.is_dir() and proc.returncode == -signal.SIGKILL, "not killed mid-run"
 
-    resumed = _train_py("--resume", "--logdir", logdir, "--eval-episodes", "2", cache=cache)
+    resumed = _train_py("--resume", "--logdir", logdir, "--eval-episodes", "2")
 
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     chex.assert_trees_all_equal(_raw(_final_state(logdir)), _raw(_final_state(tiny_run)))

@@ -173,10 +173,10 @@ SCRIPT = textwrap.dedent(
         EnvConfig(render=True, image_size=16, episode_length=5),
         SAC,
     )
-    agent = jax.eval_shape(image.init, key).agent
+    agents = jax.eval_shape(image.init_seeds, training.seed_keys(image.config)).agent
     with jax.set_mesh(meshes[2]):
         report["eval_envs_3"] = evaluation.eval_envs(3)
-        out = jax.eval_shape(lambda a: evaluation.evaluate_agent(image, a, 3, key), agent)
+        out = jax.eval_shape(lambda a: evaluation.evaluate_agents(image, a, 3, key), agents)
     report["eval_traced"] = sorted(out)
 
     uneven = training.Trainer(training.TrainConfig(num_envs=3, steps_per_epoch=10), ENV, SAC)

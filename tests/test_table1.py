@@ -3,7 +3,8 @@
 cell, and writes the whole Markdown table and its figure.
 
 The run's cells are train.py processes on the CPU test shapes of tests/test_cli.py (2 envs, never
-updating SAC): this checks the runner, not learning.
+updating SAC): this checks the runner, not learning. The `state` cell builds test_cli's tiny run's
+programs, which the suite's compile cache (conftest) holds once test_cli has run.
 """
 
 from __future__ import annotations
@@ -60,7 +61,7 @@ def test_every_cell_is_a_command_train_py_accepts():
 def _table(tmp_path: Path) -> list[str]:
     return [
         sys.executable, "-m", "mjx_reach.table1",
-        "--cells", "state-sparse", "state+demos",
+        "--cells", "state", "state+demos",
         "--seeds", "2", "--episodes", "3", "--num-envs", "2", "--demos", "2",
         f"--train-flags={TINY}",
         "--out", str(tmp_path / "cells"),
@@ -70,10 +71,9 @@ def _table(tmp_path: Path) -> list[str]:
 
 
 def test_cut_short_table_resumes_only_the_missing_cells(tmp_path):
-    env = {**os.environ, "MJX_REACH_COMPILE_CACHE": str(tmp_path / "cache")}
-    first_result = tmp_path / "cells" / "state-sparse" / table1.RESULT
+    first_result = tmp_path / "cells" / "state" / table1.RESULT
     # Cut short (as a device call that ends) once the first cell is done.
-    table = subprocess.Popen(_table(tmp_path), cwd=ROOT, env=env, start_new_session=True)
+    table = subprocess.Popen(_table(tmp_path), cwd=ROOT, start_new_session=True)
     deadline = time.monotonic() + 400
     while not first_result.exists() and table.poll() is None and time.monotonic() < deadline:
         time.sleep(0.2)
@@ -83,11 +83,11 @@ def test_cut_short_table_resumes_only_the_missing_cells(tmp_path):
     kept = first_result.read_bytes()
     assert not (tmp_path / "cells" / "state+demos" / table1.RESULT).exists()
 
-    done = subprocess.run(_table(tmp_path), cwd=ROOT, env=env, capture_output=True, text=True)
+    done = subprocess.run(_table(tmp_path), cwd=ROOT, capture_output=True, text=True)
 
     assert done.returncode == 0, done.stderr[-3000:]
-    assert "1 cells already finished (state-sparse), 1 to run" in done.stdout
-    assert "table1: state-sparse:" not in done.stdout  # not started again
+    assert "1 cells already finished (state), 1 to run" in done.stdout
+    assert "table1: state:" not in done.stdout  # not started again
     assert first_result.read_bytes() == kept
     # The metrics' last row is the greedy evaluation's, which has no wall clock of its own.
     assert math.isfinite(json.loads(kept)["train_wall_clock_s"])
@@ -95,5 +95,6 @@ def test_cut_short_table_resumes_only_the_missing_cells(tmp_path):
     rows = [line for line in doc.splitlines() if line.startswith("| ") and "paper 10k" not in line]
     assert len(rows) == len(table1.CELLS)
     assert sum("not run" in row for row in rows) == len(table1.CELLS) - 2
-    assert "`python train.py --reward sparse" in doc and "--demos 2 --demo-mode separate" in doc
+    assert "`python train.py --num-envs 2 --episodes 3 --seeds 2" in doc
+    assert "--demos 2 --demo-mode separate" in doc
     assert (tmp_path / "table1.png").read_bytes()[:4] == b"\x89PNG"
