@@ -28,8 +28,8 @@ EVAL_SEED = 1_000_003
 apart from every training seed, and the same for all of them, so runs are compared on the same
 episodes."""
 MAX_EVAL_ENVS = 1_000
-"""Envs a seed stepped together by `evaluate_agents`; more episodes run as several batches in
-turn."""
+"""Envs of one seed in an evaluation batch (`evaluate_agents` steps every seed's together); more
+episodes run as several batches in turn."""
 
 Policy = Callable[[dict[str, jax.Array], jax.Array], tuple[jax.Array, Any]]
 """`(obs, key) -> (action (num_envs, 6) in [-1, 1], extras)` on a batch of observations."""
