@@ -10,7 +10,6 @@ import shutil
 import subprocess
 import sys
 import tempfile
-from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "osmesa")  # headless MuJoCo renderer; read when mujoco loads
 # One compile cache for the whole run, not the user's: the controller makes it, and the xdist
@@ -36,7 +35,7 @@ from mjx_reach.env import EnvConfig, ReachEnv  # noqa: E402
 from mjx_reach.vec_env import VecReachEnv  # noqa: E402
 
 # Before the first compile: JAX decides once per process whether it uses the cache.
-compilation.enable_cache(Path(os.environ[_SUITE_CACHE]))
+compilation.enable_cache()  # MJX_REACH_COMPILE_CACHE, set above
 
 NUM_ENVS = 4
 

@@ -61,7 +61,7 @@ def test_every_cell_is_a_command_train_py_accepts():
 def _table(tmp_path: Path) -> list[str]:
     return [
         sys.executable, "-m", "mjx_reach.table1",
-        "--cells", "state", "state+demos",
+        "--cells", "state", "state-sparse+demos",
         "--seeds", "2", "--episodes", "3", "--num-envs", "2", "--demos", "2",
         f"--train-flags={TINY}",
         "--out", str(tmp_path / "cells"),
@@ -81,7 +81,7 @@ def test_cut_short_table_resumes_only_the_missing_cells(tmp_path):
     os.killpg(table.pid, signal.SIGKILL)
     table.wait()
     kept = first_result.read_bytes()
-    assert not (tmp_path / "cells" / "state+demos" / table1.RESULT).exists()
+    assert not (tmp_path / "cells" / "state-sparse+demos" / table1.RESULT).exists()
 
     done = subprocess.run(_table(tmp_path), cwd=ROOT, capture_output=True, text=True)
 
@@ -96,5 +96,5 @@ def test_cut_short_table_resumes_only_the_missing_cells(tmp_path):
     assert len(rows) == len(table1.CELLS)
     assert sum("not run" in row for row in rows) == len(table1.CELLS) - 2
     assert "`python train.py --num-envs 2 --episodes 3 --seeds 2" in doc
-    assert "--demos 2 --demo-mode separate" in doc
+    assert "`python train.py --reward sparse" in doc and "--demos 2 --demo-mode separate" in doc
     assert (tmp_path / "table1.png").read_bytes()[:4] == b"\x89PNG"
