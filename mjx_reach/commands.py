@@ -14,7 +14,17 @@ from typing import Any
 import jax
 import numpy as np
 
-from mjx_reach import checkpoint, compilation, evaluation, export, logs, runs, sac, training
+from mjx_reach import (
+    checkpoint,
+    compilation,
+    evaluation,
+    export,
+    logs,
+    runs,
+    sac,
+    sharding,
+    training,
+)
 from mjx_reach.cli import EvalArgs, ExportArgs, eval_env_config
 from mjx_reach.env import ReachEnv
 from mjx_reach.vec_env import VecReachEnv
@@ -48,13 +58,19 @@ def evaluate(args: EvalArgs) -> None:
     trainer = runs.on_this_backend(trainer)
     # Checked now, used after the restore (the saved env states hold the run's own draws).
     evaluated = dataclasses.replace(trainer, env_config=eval_env_config(args, trainer.env_config))
-    state, step = runs.restore_run(ckpt_dir, trainer, config, args.step)
+    # Read into a one-device training run's layout and scored under its mesh: the program is then
+    # the one the end of such a run compiled (the compile cache holds it for as many episodes).
+    mesh = sharding.make_mesh(1)
+    shapes = jax.eval_shape(trainer.init_seeds, training.seed_keys(trainer.config))
+    layout = sharding.train_state_shardings(shapes, mesh, trainer.config.num_envs, seed_axis=True)
+    state, step = runs.restore_run(ckpt_dir, trainer, config, args.step, layout, shapes)
     trainer = evaluated
 
     # The key itself for the episodes: the end of a training run scores the same ones, and every
     # seed of the run plays them.
     key = jax.random.key(args.seed)
-    result = evaluation.greedy_evaluation(trainer, state.agent, args.episodes, key)
+    with jax.set_mesh(mesh):
+        result = evaluation.greedy_evaluation(trainer, state.agent, args.episodes, key)
     seeds = trainer.config.seeds
     for k in range(seeds):
         which = f"seed {trainer.config.seed + k}: " if seeds > 1 else ""

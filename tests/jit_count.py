@@ -21,3 +21,8 @@ class CountingJit:
 
     def __call__(self, *args):
         return self._jitted(*args)
+
+    def executables(self) -> int:
+        """How many programs jit holds for it: one more means a call compiled again (a new
+        input layout or committed-ness can do that without a new trace)."""
+        return self._jitted._cache_size()

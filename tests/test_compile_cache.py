@@ -1,5 +1,6 @@
 """JAX's persistent compilation cache through train.py: a second run of the same configuration
-loads every program it compiles from the cache and writes none; turned off, nothing is cached.
+loads every program it compiles from the cache and writes none; turned off (the flag, the
+environment variable), the cache is never opened.
 
 Each run is its own process (JAX decides once per process whether to use the cache), on the
 tiny CLI configuration of test_cli.
@@ -62,10 +63,23 @@ def test_second_run_loads_every_program_from_the_cache(tmp_path):
 
 
 def test_no_compile_cache_flag(tmp_path):
-    cache = tmp_path / "cache"
-    run = _train(tmp_path / "a", str(cache), "--no-compile-cache")
-    assert not cache.exists()
-    assert run["perf/compile_cache_hits"] == 0
+    """train.py turns the cache on (creating its directory) before it checks the run's flags, so
+    a command refused at that check shows the decision without compiling anything: the cache
+    directory appears without --no-compile-cache and not with it."""
+    refused = ["--devices", "2"]  # the CPU has one device: refused once the cache is decided
+    for flags, created in (([], True), (["--no-compile-cache"], False)):
+        cache = tmp_path / f"cache{len(flags)}"
+        env = {**os.environ, "MJX_REACH_COMPILE_CACHE": str(cache)}
+        done = subprocess.run(
+            [sys.executable, "train.py", *refused, *flags, "--logdir", str(tmp_path / "run")],
+            cwd=ROOT,
+            env=env,
+            capture_output=True,
+            text=True,
+        )
+        assert done.returncode == 2 and "asked for 2 devices" in done.stderr, done.stderr
+        assert cache.is_dir() == created, flags
+        assert not (tmp_path / "run").exists()
 
 
 def test_env_turns_the_cache_off(monkeypatch, tmp_path):

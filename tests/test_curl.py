@@ -482,7 +482,10 @@ def test_curl_checkpoint_restores_and_evaluates(curl_run, tmp_path):
 
     evaluate = _jit(evaluate)
     key = jax.random.key(3)
-    out, expected = evaluate(restored.agent, key), evaluate(state.agent, key)
+    # Committed to the device, as restored arrays are: jit compiles a committed and an
+    # uncommitted argument (the epoch's output) separately, a second compile of the same trace.
+    trained = jax.device_put(state.agent, jax.devices()[0])
+    out, expected = evaluate(restored.agent, key), evaluate(trained, key)
     assert out["pixels"].shape == (ENV_CONFIG.episode_length, 2, 2, SIZE, SIZE, 3)
     assert np.all(np.isfinite(np.asarray(out["final_distance"])))
     np.testing.assert_array_equal(out["final_distance"], expected["final_distance"])

@@ -10,6 +10,8 @@ leftovers of an aborted Orbax read would print there). The tiny run builds test_
 
 from __future__ import annotations
 
+import contextlib
+import io
 import os
 import shutil
 import signal
@@ -36,7 +38,9 @@ TINY = [
     "--updates-per-step", "1",
     "--checkpoint-every", "1",
     "--keep-checkpoints", "5",
-    "--eval-episodes", "2",
+    # No greedy evaluation at the end (nothing here reads it): one program fewer to trace in
+    # each run; the init and epoch stay test_cli's, which the suite's compile cache holds.
+    "--eval-episodes", "0",
     "--buffer-size", "1000",  # as test_cli's TINY: the CPU preset's 1e6 is slow at XLA level 0
 ]  # fmt: skip
 
@@ -51,8 +55,9 @@ def tiny_run(tmp_path_factory) -> Path:
     """A finished tiny CLI run of 2 seeds and 4 episodes (2 envs, epochs of 50 steps), a
     checkpoint each epoch, all kept."""
     logdir = tmp_path_factory.mktemp("faults") / "run"
-    result = _train_py(*TINY, "--logdir", logdir)
-    assert result.returncode == 0, result.stderr[-2000:]
+    # In this process (no interpreter to start); the runs that damage or kill it are apart.
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+        assert train.main([str(a) for a in (*TINY, "--logdir", logdir)]) == 0
     return logdir
 
 
@@ -138,7 +143,7 @@ def _raw(tree):
     return jax.tree.map(lambda x: jax.random.key_data(x) if is_key(x) else x, tree)
 
 
-def test_killed_run_resumes_to_the_uninterrupted_state(tiny_run, tmp_path):
+def test_killed_run_resumes_to_the_uninterrupted_state(capsys, tiny_run, tmp_path):
     logdir = tmp_path / "killed"
     first = checkpoint.checkpoint_dir(logdir) / "1"
     proc = subprocess.Popen(
@@ -156,9 +161,10 @@ def test_killed_run_resumes_to_the_uninterrupted_state(tiny_run, tmp_path):
         proc.wait(timeout=900)
     assert first.is_dir() and proc.returncode == -signal.SIGKILL, "not killed mid-run"
 
-    resumed = _train_py("--resume", "--logdir", logdir, "--eval-episodes", "2")
+    # In this process (the kill was the other's); --eval-episodes is not the run's but the call's.
+    code, _, err = cli(capsys, "--resume", "--logdir", logdir, "--eval-episodes", "0")
 
-    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert code == 0, err
     chex.assert_trees_all_equal(_raw(_final_state(logdir)), _raw(_final_state(tiny_run)))
 
 

@@ -2,10 +2,12 @@
 axis and update batch, checkpoints that move between device counts, and clear errors for uneven
 splits.
 
-JAX fixes the CPU device count when it starts, so the 2-device checks run once, in a subprocess
-with `--xla_force_host_platform_device_count=2`, and report back as JSON; the tests below read
-that report. The subprocess compiles the tiny epoch of `tests/test_training.py` for a 1-device and
-a 2-device mesh (about 45 s on 2 CPU cores, most of this file's cost).
+JAX fixes the CPU device count when it starts, so the 2-device side runs once, in a subprocess
+with `--xla_force_host_platform_device_count=2`, and reports back as JSON; the tests below read
+that report. The 1-device side is `tests/test_training.py`'s tiny `PLAIN` run, compiled here as
+there (the suite's compile cache holds its programs), which the subprocess's run is compared
+with; each side restores the other's checkpoint and trains on. The subprocess compiles the
+2-device epoch (about 25 s on 2 CPU cores, most of this file's cost).
 """
 
 from __future__ import annotations
@@ -19,44 +21,40 @@ import textwrap
 from pathlib import Path
 
 import jax
+import numpy as np
 import pytest
 from jax.sharding import PartitionSpec as P
+from test_training import PLAIN, _compile, _leaves, _restore
 
-from mjx_reach import sac, sharding, training
+from mjx_reach import checkpoint, sac, sharding, training
 from mjx_reach.env import EnvConfig
 
 ROOT = Path(__file__).resolve().parents[1]  # where train.py lives
 RTOL, ATOL = 1e-4, 1e-5
 EPOCHS = 3
+NUM_ENVS = PLAIN.config.num_envs
 
 SCRIPT = textwrap.dedent(
     r"""
-    import json, re, sys, tempfile
+    import json, re, sys
+    from pathlib import Path
 
     import jax
     import numpy as np
 
-    from mjx_reach import checkpoint, evaluation, sac, sharding, training
+    sys.path.insert(0, {tests!r})
+    from test_training import PLAIN as trainer
+
+    from mjx_reach import checkpoint, evaluation, sharding, training
     from mjx_reach.env import EnvConfig, ReachEnv
     from mjx_reach.vec_env import VecReachEnv
 
-    RTOL, ATOL, EPOCHS = {rtol}, {atol}, {epochs}
+    EPOCHS = {epochs}
+    ONE_CHECKPOINT, ONE_LEAVES, OUT = map(Path, sys.argv[1:])
     FAST_COMPILE = {{"xla_backend_optimization_level": 0}}
-    ENV = EnvConfig(
-        episode_length=30, target_low=(0.127, 0.092, 0.28), target_high=(0.167, 0.132, 0.31)
-    )
-    SAC = sac.SACConfig(
-        batch_size=16, updates_per_step=2, actor_hidden=(32, 32), critic_hidden=(32, 32),
-        buffer_size=2000, min_replay_size=40, actor_lr=1e-3, critic_lr=1e-3,
-    )
-    NUM_ENVS = 4
-    trainer = training.Trainer(
-        training.TrainConfig(num_envs=NUM_ENVS, steps_per_epoch=10), ENV, SAC
-    )
+    NUM_ENVS = trainer.config.num_envs
     key = jax.random.key(0)
     abstract = jax.eval_shape(trainer.init, key)
-    # Replicated update on 1 device; on 2, every gradient step's batch split over them.
-    plain_epoch = trainer.make_epoch()
     report = {{"device_count": jax.device_count()}}
     compiles = []  # XLA compilations of anything, as jax.monitoring reports them
     jax.monitoring.register_event_duration_secs_listener(
@@ -73,14 +71,6 @@ SCRIPT = textwrap.dedent(
             out[jax.tree_util.keystr(path)] = np.asarray(x)
         return out
 
-    def not_close(a, b):
-        la, lb = leaves(a), leaves(b)
-        return [k for k in lb if not np.allclose(la[k], lb[k], rtol=RTOL, atol=ATOL)]
-
-    def not_equal(a, b):
-        la, lb = leaves(a), leaves(b)
-        return [k for k in lb if la[k].dtype != lb[k].dtype or la[k].tobytes() != lb[k].tobytes()]
-
     def layout(state):
         qpos, action = state.env.data.qpos, state.buffer.data["action"]
         return {{
@@ -94,65 +84,59 @@ SCRIPT = textwrap.dedent(
             "key_replicated": state.key.sharding.is_fully_replicated,
         }}
 
-    meshes, shardings, epochs, states = {{}}, {{}}, {{}}, {{}}
-    for n in (1, 2):
-        mesh = sharding.make_mesh(n)
-        s = sharding.train_state_shardings(abstract, mesh, NUM_ENVS)
-        init = jax.jit(trainer.init, out_shardings=s, compiler_options=FAST_COMPILE)
-        epoch = plain_epoch if n == 1 else trainer.make_epoch(sharding.batch_sharding(mesh))
-        ep = jax.jit(
-            epoch,
-            in_shardings=(s,),
-            out_shardings=(s, sharding.replicated(mesh)),
-            donate_argnums=0,
-            compiler_options=FAST_COMPILE,
-        )
-        state = init(key)
-        for _ in range(EPOCHS):
-            state, metrics = ep(state)
-        meshes[n], shardings[n], epochs[n], states[n] = mesh, s, ep, state
-        report[f"layout_{{n}}"] = layout(state)
-        report[f"updates_{{n}}"] = int(state.agent.step)
-        report[f"metrics_sharded_{{n}}"] = all(
-            m.sharding.is_fully_replicated for m in metrics.values()
-        )
-    report["agent_not_close"] = not_close(states[2].agent, states[1].agent)
-    diffs = [
-        float(np.max(np.abs(a.astype(np.float64) - b.astype(np.float64))))
-        for a, b in zip(leaves(states[2].agent).values(), leaves(states[1].agent).values())
-        if a.dtype.kind == "f" and a.size
-    ]
-    report["agent_max_abs_diff"] = max(diffs)
-    report["buffer_not_close"] = not_close(states[2].buffer, states[1].buffer)
+    # Every gradient step's batch split over the 2 devices, the envs too.
+    mesh = sharding.make_mesh(2)
+    layout_2 = sharding.train_state_shardings(abstract, mesh, NUM_ENVS)
+    init = jax.jit(trainer.init, out_shardings=layout_2, compiler_options=FAST_COMPILE)
+    epoch = jax.jit(
+        trainer.make_epoch(sharding.batch_sharding(mesh)),
+        in_shardings=(layout_2,),
+        out_shardings=(layout_2, sharding.replicated(mesh)),
+        donate_argnums=0,
+        compiler_options=FAST_COMPILE,
+    )
+    state = init(key)
+    for _ in range(EPOCHS):
+        state, metrics = epoch(state)
+    report["layout_2"] = layout(state)
+    report["updates_2"] = int(state.agent.step)
+    report["metrics_replicated_2"] = all(
+        m.sharding.is_fully_replicated for m in metrics.values()
+    )
+    # For the 1-device side to compare with and to restore.
+    np.savez(OUT / "two.npz", **leaves(state))
+    with checkpoint.CheckpointSaver(OUT / "two_checkpoint") as saver:
+        saver.save(EPOCHS, state, {{"saved_on": 2}})
 
     # Collectives of the compiled 2-device epoch: (op, result shapes) of each.
-    hlo = epochs[2].lower(states[2]).compile().as_text()
+    hlo = epoch.lower(state).compile().as_text()
     op = r"= (.+?) (all-gather|all-to-all|collective-permute|all-reduce)(?:-start)?\("
     report["collectives"] = [[m.group(2), m.group(1)] for m in re.finditer(op, hlo)]
     # The critic's first layer (32 wide) on this device's rows: B/2 = 8 when split, else 16.
     report["critic_dot_rows"] = sorted(
         {{int(m.group(1)) for m in re.finditer(r"f32\[(\d+),32\]\S* dot\(", hlo)}}
     )
-    report["buffer_steps"] = int(states[2].buffer.max_steps)
+    report["buffer_steps"] = int(state.buffer.max_steps)
 
-    # Checkpoints across device counts: saved from one layout, restored into the other's target.
-    for saved, target in ((2, 1), (1, 2)):
-        with tempfile.TemporaryDirectory() as tmp:
-            with checkpoint.CheckpointSaver(tmp) as saver:
-                saver.save(EPOCHS, states[saved], {{"saved_on": saved}})
-            goal = sharding.with_shardings(checkpoint.abstract_state(abstract), shardings[target])
-            restored, config, _ = checkpoint.restore(tmp, goal)
-        name = f"restore_{{saved}}_to_{{target}}"
-        report[name] = {{
-            "config": config,
-            "not_equal": not_equal(restored, states[saved]),
-            "layout": layout(restored),
-        }}
-        # Training goes on from the restored state with the target's compiled epoch, no recompile.
-        before = len(compiles)
-        restored, metrics = epochs[target](restored)
-        report[name]["compiles"] = len(compiles) - before
-        report[name]["finite"] = all(bool(np.isfinite(m)) for m in jax.device_get(metrics).values())
+    # The 1-device run's checkpoint restored into this layout; training goes on with the
+    # compiled epoch, no recompile.
+    goal = sharding.with_shardings(checkpoint.abstract_state(abstract), layout_2)
+    restored, config, _ = checkpoint.restore(ONE_CHECKPOINT, goal)
+    saved, got = np.load(ONE_LEAVES), leaves(restored)
+    report["restore_1_to_2"] = {{
+        "config": config,
+        "not_equal": [
+            k for k, a in got.items()
+            if a.dtype != saved[k].dtype or a.tobytes() != saved[k].tobytes()
+        ],
+        "layout": layout(restored),
+    }}
+    before = len(compiles)
+    restored, metrics = epoch(restored)
+    report["restore_1_to_2"]["compiles"] = len(compiles) - before
+    report["restore_1_to_2"]["finite"] = all(
+        bool(np.isfinite(m)) for m in jax.device_get(metrics).values()
+    )
 
     # Rendering runs per device on its own envs under the mesh (`sharding.per_env_shard`), the same
     # frames as on one device.
@@ -160,7 +144,7 @@ SCRIPT = textwrap.dedent(
     plain = jax.jit(vec.reset)(key).obs["pixels"]
     jaxpr = str(jax.make_jaxpr(vec.reset)(key))
     report["render_shard_maps_without_mesh"] = jaxpr.count("shard_map")
-    with jax.set_mesh(meshes[2]):
+    with jax.set_mesh(mesh):
         report["render_shard_maps"] = str(jax.make_jaxpr(vec.reset)(key)).count("shard_map")
         split = jax.jit(vec.reset)(key).obs["pixels"]
     report["render_equal"] = bool(np.array_equal(np.asarray(plain), np.asarray(split)))
@@ -171,17 +155,21 @@ SCRIPT = textwrap.dedent(
     image = training.Trainer(
         training.TrainConfig(num_envs=NUM_ENVS, steps_per_epoch=10, pipeline="image"),
         EnvConfig(render=True, image_size=16, episode_length=5),
-        SAC,
+        trainer.sac_config,
     )
     agents = jax.eval_shape(image.init_seeds, training.seed_keys(image.config)).agent
-    with jax.set_mesh(meshes[2]):
+    with jax.set_mesh(mesh):
         report["eval_envs_3"] = evaluation.eval_envs(3)
         out = jax.eval_shape(lambda a: evaluation.evaluate_agents(image, a, 3, key), agents)
     report["eval_traced"] = sorted(out)
 
-    uneven = training.Trainer(training.TrainConfig(num_envs=3, steps_per_epoch=10), ENV, SAC)
+    uneven = training.Trainer(
+        training.TrainConfig(num_envs=3, steps_per_epoch=10),
+        trainer.env_config,
+        trainer.sac_config,
+    )
     try:
-        sharding.train_state_shardings(jax.eval_shape(uneven.init, key), meshes[2], 3)
+        sharding.train_state_shardings(jax.eval_shape(uneven.init, key), mesh, 3)
         report["uneven_error"] = None
     except ValueError as e:
         report["uneven_error"] = str(e)
@@ -192,14 +180,38 @@ SCRIPT = textwrap.dedent(
 
 
 @pytest.fixture(scope="module")
-def report() -> dict:
-    """Run the 2-device checks in a fresh interpreter and parse its JSON report."""
-    code = SCRIPT.format(rtol=RTOL, atol=ATOL, epochs=EPOCHS)
+def one_device(tmp_path_factory):
+    """`PLAIN`'s run of `EPOCHS` epochs on one device, compiled as tests/test_training.py does;
+    its jitted functions, its final state and a folder holding its checkpoint and leaves."""
+    compiled = _compile(PLAIN)
+    state, _ = compiled.run(compiled.init(jax.random.key(0)), epochs=EPOCHS)
+    folder = tmp_path_factory.mktemp("one_device")
+    with checkpoint.CheckpointSaver(folder / "checkpoint") as saver:
+        saver.save(EPOCHS, state, {"saved_on": 1})
+    np.savez(folder / "leaves.npz", **_leaves(state))
+    return compiled, state, folder
+
+
+@pytest.fixture(scope="module")
+def two_device_dir(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("two_devices")
+
+
+@pytest.fixture(scope="module")
+def report(one_device, two_device_dir) -> dict:
+    """Run the 2-device side in a fresh interpreter and parse its JSON report."""
+    code = SCRIPT.format(tests=str(ROOT / "tests"), epochs=EPOCHS)
+    folder = one_device[2]
     # The suite's XLA flags (conftest: optimisation level 0) and 2 CPU devices.
     flags = "--xla_force_host_platform_device_count=2 --xla_cpu_use_fusion_emitters=false"
     env = {**os.environ, "XLA_FLAGS": f"{os.environ['XLA_FLAGS']} {flags}", "JAX_PLATFORMS": "cpu"}
+    argv = [folder / "checkpoint", folder / "leaves.npz", two_device_dir]
     result = subprocess.run(
-        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600
+        [sys.executable, "-c", code, *map(str, argv)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
     )
     assert result.returncode == 0, f"subprocess failed:\n{result.stderr[-4000:]}"
     lines = [line for line in result.stdout.splitlines() if line.startswith("REPORT ")]
@@ -207,12 +219,23 @@ def report() -> dict:
     return json.loads(lines[-1].removeprefix("REPORT "))
 
 
-def test_two_devices_learn_the_same_params_as_one(report):
+def _not_equal(saved: dict[str, np.ndarray], got: dict[str, np.ndarray]) -> list[str]:
+    """The leaves of `saved` whose dtype or bytes differ in `got`."""
+    same = lambda a, b: a.dtype == b.dtype and a.tobytes() == b.tobytes()  # noqa: E731
+    return [k for k, a in saved.items() if not same(got[k], a)]
+
+
+def test_two_devices_learn_the_same_params_as_one(one_device, report, two_device_dir):
     assert report["device_count"] == 2
+    _, one, _ = one_device
     # 40 transitions are sampleable after the first epoch: SAC updated in the later ones.
-    assert report["updates_1"] > 0 and report["updates_2"] == report["updates_1"]
-    assert report["agent_not_close"] == [], report["agent_max_abs_diff"]
-    assert report["buffer_not_close"] == []
+    assert int(one.agent.step) > 0 and report["updates_2"] == int(one.agent.step)
+    two, mine = dict(np.load(two_device_dir / "two.npz")), _leaves(one)
+    assert set(two) == set(mine)
+    for part in (".agent", ".buffer"):
+        names = [name for name in mine if name.startswith(part)]
+        far = [n for n in names if not np.allclose(two[n], mine[n], rtol=RTOL, atol=ATOL)]
+        assert names and not far, far
 
 
 def test_replay_buffer_is_never_gathered(report):
@@ -244,28 +267,42 @@ def test_evaluation_batch_is_even_over_devices(report):
     assert report["eval_traced"] == ["eval/final_distance", "eval/success_rate"]
 
 
-def test_env_axis_is_split_and_learner_replicated(report):
-    one, two = report["layout_1"], report["layout_2"]
-    assert one["qpos_devices"] == 1 and one["qpos_shards"][0][0] == 4
+def test_env_axis_is_split_and_learner_replicated(one_device, report):
+    qpos = one_device[1].env.data.qpos
+    assert qpos.sharding.num_devices == 1 and qpos.shape[0] == NUM_ENVS
+    two = report["layout_2"]
     assert two["qpos_devices"] == 2 and two["rng_devices"] == 2
     # Each device holds half of the envs: (2, nq) env rows, (T, 2, 6) buffer columns.
     assert [shape[0] for shape in two["qpos_shards"]] == [2]
     assert [shape[1:] for shape in two["action_shards"]] == [[2, 6]]
     assert two["agent_replicated"] and two["key_replicated"]
-    assert report["metrics_sharded_2"]
+    assert report["metrics_replicated_2"]
 
 
-@pytest.mark.parametrize("name", ["restore_2_to_1", "restore_1_to_2"])
-def test_checkpoint_moves_between_device_counts(report, name):
-    restored = report[name]
-    saved, target = int(name[-6]), int(name[-1])
-    assert restored["config"] == {"saved_on": saved}
+def test_one_device_checkpoint_trains_on_two(report):
+    restored = report["restore_1_to_2"]
+    assert restored["config"] == {"saved_on": 1}
     assert restored["not_equal"] == [], "restored leaves differ from the saved state"
-    assert restored["layout"]["qpos_devices"] == target
+    assert restored["layout"]["qpos_devices"] == 2
     assert restored["layout"]["agent_replicated"]
     assert restored["finite"]
     assert report["total_compiles"] > 0, "the compile counter counts nothing"
     assert restored["compiles"] == 0, "the restored layout made the epoch compile again"
+
+
+def test_two_device_checkpoint_trains_on_one(one_device, report, two_device_dir):
+    compiled = one_device[0]
+    restored, config, step = _restore(two_device_dir / "two_checkpoint", PLAIN)
+    assert (step, config) == (EPOCHS, {"saved_on": 2})
+    saved = dict(np.load(two_device_dir / "two.npz"))
+    assert _not_equal(saved, _leaves(restored)) == [], "restored leaves differ from the saved"
+    assert all(x.sharding.num_devices == 1 for x in jax.tree.leaves(restored))
+    # Training goes on with the compiled epoch: no new trace, no new executable.
+    traces, executables = compiled.epoch.traces, compiled.epoch.executables()
+    assert executables > 0, "the executable counter counts nothing"
+    _, metrics = compiled.epoch(restored)
+    assert (compiled.epoch.traces, compiled.epoch.executables()) == (traces, executables)
+    assert all(np.isfinite(v) for v in jax.device_get(metrics).values())
 
 
 def test_rendering_is_split_per_device_under_the_mesh(report):
