@@ -213,8 +213,11 @@ def restore_run(
     if shapes is None:
         shapes = jax.eval_shape(trainer.init_seeds, training.seed_keys(trainer.config))
     phase = shapes.demo_phase
-    if version in INIT_DEMO_VERSIONS:
+    saved_shardings = shardings
+    if version in INIT_DEMO_VERSIONS:  # saved without a demo phase: none to read
         shapes = shapes.replace(demo_phase=None)
+        if shardings is not None:
+            saved_shardings = shardings.replace(demo_phase=None)
     if version in ONE_AGENT_VERSIONS:
         abstract = checkpoint.abstract_state(jax.tree.map(lambda x: x[0], shapes))
         state, _, step = checkpoint.restore(directory, abstract, step)
@@ -222,7 +225,7 @@ def restore_run(
     else:
         abstract = checkpoint.abstract_state(shapes)
         if shardings is not None:
-            abstract = sharding.with_shardings(abstract, shardings.replace(demo_phase=None))
+            abstract = sharding.with_shardings(abstract, saved_shardings)
         state, _, step = checkpoint.restore(directory, abstract, step)
     if version in INIT_DEMO_VERSIONS and phase is not None:
         state = state.replace(demo_phase=_finished_demo_phase(trainer, phase))

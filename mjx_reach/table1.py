@@ -197,7 +197,9 @@ def run_table(args: Table1Args) -> None:
                 raise RuntimeError(
                     f"table1: cell {cell} failed (exit {process.returncode}):\n{tail}"
                 )
-            result = cell_result(args.out / cell, args.episodes, time.perf_counter() - start)
+            result = cell_result(
+                args.out / cell, args.episodes, time.perf_counter() - start, args.parallel
+            )
             (args.out / cell / RESULT).write_text(json.dumps(result, indent=2))
             print(
                 f"table1: {cell} done: {_cell_text(result['at'][-1])} at {args.episodes} episodes"
@@ -272,9 +274,19 @@ def _last_logged(column: np.ndarray) -> float:
     return float(column[np.isfinite(column)][-1])
 
 
-def cell_result(cell_dir: Path, episodes: int, wall_s: float) -> dict:
+def train_seconds(wall_clock: np.ndarray) -> float:
+    """A run's training time from its `perf/wall_clock_s` column, summed over the processes that
+    trained it: each resumed process counts from zero again (and a resume drops the rows past its
+    checkpoint, so epochs trained twice count once). NaN rows (the greedy evaluation's) are
+    skipped."""
+    wall_clock = wall_clock[np.isfinite(wall_clock)]
+    ends = np.append(wall_clock[1:] < wall_clock[:-1], True)  # a process's last row
+    return float(wall_clock[ends].sum())
+
+
+def cell_result(cell_dir: Path, episodes: int, wall_s: float, parallel: int) -> dict:
     """Per-seed success at 1/3, 2/3 and all of `episodes`, episodes to 95%, greedy evaluation,
-    wall clock and card of a finished cell."""
+    wall clock and card of a finished cell that ran beside up to `parallel - 1` others."""
     columns = logs.read_metrics(cell_dir / RUN / logs.CSV_NAME)
     counts, rates = seed_curves(columns, "episodes"), seed_curves(columns, SUCCESS)
     at = []
@@ -294,9 +306,9 @@ def cell_result(cell_dir: Path, episodes: int, wall_s: float) -> dict:
         "at": at,
         "episodes_to_95": to_target,
         "greedy_eval": None if greedy is None else _last_logged(greedy),
-        "wall_clock_s": wall_s,
-        # The metrics' last row is the greedy evaluation's, with no wall clock of its own.
-        "train_wall_clock_s": _last_logged(columns["perf/wall_clock_s"]),
+        "wall_clock_s": wall_s,  # the last process's, compiling and evaluating included
+        "train_wall_clock_s": train_seconds(columns["perf/wall_clock_s"]),
+        "parallel": parallel,
         "card": card[-1] if card else "unknown",
     }
 
@@ -329,11 +341,14 @@ def write_report(args: Table1Args) -> None:
         f"{' / '.join(marks)} episodes beside the paper's 10k / 20k / 30k. Greedy: the greedy "
         "policy on fresh episodes at the end (where the run measured it). Episodes to 95%: the "
         "first epoch with a full window of episodes at >= 95%, mean over the seeds that reached "
-        "it. The rows after the paper's six are not the paper's (docs/RESULTS.md says how each "
+        "it. Training time: the seconds the cell's train.py processes spent training (summed over "
+        "the device calls it took; compiling and the final evaluation not counted), with, in "
+        "brackets, how many cells shared the device at most (`--parallel`). The rows after the "
+        "paper's six are not the paper's (docs/RESULTS.md says how each "
         "departs from it); their paper columns are those of the paper's row each changes.",
         "",
         f"| row | demos | ours {marks[0]} | {marks[1]} | {marks[2]} | paper 10k | 20k | 30k "
-        "| episodes to 95% | greedy | wall clock | card |",
+        "| episodes to 95% | greedy | training time | card |",
         "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
     ]
     for cell in CELLS:
@@ -351,7 +366,7 @@ def write_report(args: Table1Args) -> None:
             extra = [
                 to95,
                 "" if greedy is None else f"{100 * greedy:.1f}%",
-                f"{result['wall_clock_s']:.0f} s",
+                f"{result['train_wall_clock_s']:.0f} s ({result.get('parallel', '?')})",
                 result["card"],
             ]
         lines.append(
@@ -361,7 +376,9 @@ def write_report(args: Table1Args) -> None:
         )
     lines += [
         "",
-        "Commands (each cell's run directory holds its `command.txt` and `train.log`):",
+        f"The cells' results and curves are in `{args.out}` (rewrite this page from them: "
+        f"`python -m mjx_reach.table1 --report-only --out {args.out}`). The commands (each "
+        "cell's run directory holds its `command.txt` and `train.log`):",
         "",
     ]
     lines += [f"- `{cell}`: `{results[cell]['command']}`" for cell in CELLS if cell in results]

@@ -18,6 +18,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import tyro
 
@@ -98,3 +99,9 @@ def test_cut_short_table_resumes_only_the_missing_cells(tmp_path):
     assert "`python train.py --num-envs 2 --episodes 3 --seeds 2" in doc
     assert "`python train.py --reward sparse" in doc and "--demos 2 --demo-mode separate" in doc
     assert (tmp_path / "table1.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_training_time_sums_every_process_of_a_resumed_run():
+    # Two processes (the second resumed, its clock from zero again); NaN: evaluation rows.
+    wall_clock = np.array([1.0, 2.0, np.nan, 0.5, 3.0, np.nan])
+    assert table1.train_seconds(wall_clock) == 5.0

@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 from jit_count import CountingJit
 
-from mjx_reach import checkpoint, expert, replay, runs, sac, training
+from mjx_reach import checkpoint, expert, replay, runs, sac, sharding, training
 from mjx_reach.env import EnvConfig
 
 # About halves the CPU compiles (as in tests/test_expert.py); every comparison below is between
@@ -430,21 +430,32 @@ def test_prefill_writes_the_demos_into_the_main_buffer(separate, prefill):
     assert int(state.buffer.size) == slots + PREFILL.config.steps_per_epoch
 
 
-def test_a_run_whose_init_recorded_its_demos_restores_with_its_phase_over(separate, tmp_path):
-    """A checkpoint of version 3 (the demos recorded by the init: no `DemoPhase` saved) reads
-    back as the run it was, its demo phase over."""
+@pytest.mark.parametrize("version", [runs.CONFIG_VERSION, 3])
+def test_a_demo_run_restores_into_a_training_layout(separate, tmp_path, version):
+    """A separate-demos run's checkpoint reads back into a one-device training layout (as
+    `--resume` and `train.py eval` read it). Of version 3 (the demos recorded by the init: no
+    `DemoPhase` saved) it reads back as the run it was, its demo phase over."""
     state, _ = _record_demos(separate, jax.random.key(7))
-    saved = jax.tree.map(lambda x: x[None], state.replace(demo_phase=None))  # the seed axis
+    saved = jax.tree.map(lambda x: x[None], state)  # the seed axis
+    if version == 3:
+        saved = saved.replace(demo_phase=None)
     directory = checkpoint.checkpoint_dir(tmp_path)
     with checkpoint.CheckpointSaver(directory) as saver:
-        saver.save(1, saved, {"version": 3})
+        saver.save(1, saved, {"version": version})
+    shapes = jax.eval_shape(SEPARATE.init_seeds, training.seed_keys(SEPARATE.config))
+    mesh = sharding.make_mesh(1)
+    layout = sharding.train_state_shardings(shapes, mesh, SEPARATE.config.num_envs, seed_axis=True)
 
-    restored, step = runs.restore_run(directory, SEPARATE, {"version": 3})
+    restored, step = runs.restore_run(directory, SEPARATE, {"version": version}, None, layout)
 
     assert step == 1
-    assert_trees_equal(restored.replace(demo_phase=None), saved)
-    assert int(restored.demo_phase.step[0]) == SEPARATE.demo_steps
-    assert restored.demo_phase.keys.shape == state.demo_phase.keys[None].shape
+    assert jax.tree.structure(restored) == jax.tree.structure(shapes)
+    if version == 3:
+        assert_trees_equal(restored.replace(demo_phase=None), saved)
+        assert int(restored.demo_phase.step[0]) == SEPARATE.demo_steps
+        assert restored.demo_phase.keys.shape == state.demo_phase.keys[None].shape
+    else:
+        assert_trees_equal(restored, saved)
 
 
 def test_prefill_demos_that_do_not_fit_the_buffer_are_refused():
