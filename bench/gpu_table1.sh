@@ -11,6 +11,7 @@
 # `python -m mjx_reach.table1 --report-only` rewrites the table from them. A cell cut short starts
 # over on the next call (its checkpoints stay on the machine). The device returns at most 8 files.
 source bench/gpu_setup.sh
+set -o pipefail  # the table's exit status, not tee's
 OUT_DIR=runs/table1
 
 pack() {  # the cells' small files (an unfinished cell's curve so far too), and the table
@@ -32,5 +33,7 @@ pack() {  # the cells' small files (an unfinished cell's curve so far too), and 
 packer=$!
 python3 -m mjx_reach.table1 --out "$OUT_DIR" --parallel "${PARALLEL:-4}" --cells "$@" 2>&1 \
   | tee -a "$OUT/table1.log"
+status=$?
 kill "$packer" 2>/dev/null
 pack
+exit $status

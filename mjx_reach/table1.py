@@ -175,6 +175,7 @@ def run_table(args: Table1Args) -> None:
     if detector is None and any(row_of(c).detector for c in todo):
         detector, training = _shared_detector(args)
     running: list[tuple[str, subprocess.Popen, float]] = []
+    failed: list[str] = []
     while todo or running:
         if training is not None and training.poll() is not None:
             if training.returncode != 0:
@@ -192,11 +193,14 @@ def run_table(args: Table1Args) -> None:
                 continue
             running.remove(item)
             log = args.out / cell / "train.log"
-            if process.returncode != 0:
-                tail = log.read_text()[-1500:] if log.exists() else ""
-                raise RuntimeError(
-                    f"table1: cell {cell} failed (exit {process.returncode}):\n{tail}"
+            if process.returncode != 0:  # reported now; the other cells go on
+                failed.append(cell)
+                print(
+                    f"table1: cell {cell} failed (exit {process.returncode}), its log {log} "
+                    f"ends:\n{_log_tail(log)}",
+                    file=sys.stderr,
                 )
+                continue
             result = cell_result(
                 args.out / cell, args.episodes, time.perf_counter() - start, args.parallel
             )
@@ -206,6 +210,19 @@ def run_table(args: Table1Args) -> None:
             )
             write_report(args)
     write_report(args)
+    if failed:
+        raise RuntimeError(
+            f"table1: {len(failed)} cells failed ({', '.join(failed)}): their train.log says why; "
+            "the table holds the others"
+        )
+
+
+def _log_tail(log: Path, lines: int = 15) -> str:
+    """A train.log's last lines, without the progress bar's redraws."""
+    if not log.exists():
+        return ""
+    text = [line.rsplit("\r", 1)[-1] for line in log.read_text().splitlines()]
+    return "\n".join([line for line in text if "%|" not in line][-lines:])
 
 
 def _shared_detector(args: Table1Args) -> tuple[Path, subprocess.Popen | None]:

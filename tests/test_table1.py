@@ -1,6 +1,7 @@
 """`python -m mjx_reach.table1`: every cell's command is one train.py accepts; a tiny table
-(2 cells, 2 seeds, a few episodes) cut short after its first cell resumes, runs only the missing
-cell, and writes the whole Markdown table and its figure.
+(3 cells, 2 seeds, a few episodes) cut short after its first cell resumes, runs only the missing
+cells (one of which fails without stopping the other), and writes the whole Markdown table and
+its figure.
 
 The run's cells are train.py processes on the CPU test shapes of tests/test_cli.py (2 envs, never
 updating SAC): this checks the runner, not learning. The `state` cell builds test_cli's tiny run's
@@ -62,7 +63,8 @@ def test_every_cell_is_a_command_train_py_accepts():
 def _table(tmp_path: Path) -> list[str]:
     return [
         sys.executable, "-m", "mjx_reach.table1",
-        "--cells", "state", "state-sparse+demos",
+        # boxes fails at once (no detector there): the others go on, and the table says so.
+        "--cells", "state", "state-sparse+demos", "boxes", "--detector", str(tmp_path / "none"),
         "--seeds", "2", "--episodes", "3", "--num-envs", "2", "--demos", "2",
         f"--train-flags={TINY}",
         "--out", str(tmp_path / "cells"),
@@ -86,8 +88,11 @@ def test_cut_short_table_resumes_only_the_missing_cells(tmp_path):
 
     done = subprocess.run(_table(tmp_path), cwd=ROOT, capture_output=True, text=True)
 
-    assert done.returncode == 0, done.stderr[-3000:]
-    assert "1 cells already finished (state), 1 to run" in done.stdout
+    assert done.returncode == 2, done.stderr[-3000:]
+    assert "1 cells already finished (state), 2 to run" in done.stdout
+    assert "table1: cell boxes failed (exit 2)" in done.stderr
+    assert "error: table1: 1 cells failed (boxes)" in done.stderr
+    assert (tmp_path / "cells" / "state-sparse+demos" / table1.RESULT).exists()
     assert "table1: state:" not in done.stdout  # not started again
     assert first_result.read_bytes() == kept
     # The metrics' last row is the greedy evaluation's, which has no wall clock of its own.
