@@ -61,8 +61,7 @@ def evaluate(args: EvalArgs) -> None:
     # Read into a one-device training run's layout and scored under its mesh: the program is then
     # the one the end of such a run compiled (the compile cache holds it for as many episodes).
     mesh = sharding.make_mesh(1)
-    shapes = jax.eval_shape(trainer.init_seeds, training.seed_keys(trainer.config))
-    layout = sharding.train_state_shardings(shapes, mesh, trainer.config.num_envs, seed_axis=True)
+    shapes, layout = runs.state_layout(trainer, mesh)
     state, step = runs.restore_run(ckpt_dir, trainer, config, args.step, layout, shapes)
     trainer = evaluated
 

@@ -150,8 +150,7 @@ def open_run(
     else:
         trainer = runs.keep_detector_copy(fresh, logdir)
     init_seeds = trainer.init_seeds
-    shapes = jax.eval_shape(init_seeds, training.seed_keys(trainer.config))
-    layout = sharding.train_state_shardings(shapes, mesh, trainer.config.num_envs, seed_axis=True)
+    shapes, layout = runs.state_layout(trainer, mesh, init_seeds)
     # Each gradient step's batch split over the devices too (gradients all-reduced).
     split = sharding.batch_sharding(mesh) if mesh.size > 1 else None
     epoch = jax.jit(

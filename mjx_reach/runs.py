@@ -13,6 +13,7 @@ enforced by `training.Trainer` itself, however it is built.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Literal
 
@@ -181,6 +182,24 @@ def trainer_from_json(config: dict[str, Any], run_dir: Path) -> training.Trainer
         curl_config=build(curl.CurlConfig, config.get("curl", {})),
         detector=load_detector(train_config, run_dir),
     )
+
+
+def state_layout(
+    trainer: training.Trainer,
+    mesh: jax.sharding.Mesh,
+    init_seeds: Callable[[jax.Array], training.TrainState] | None = None,
+) -> tuple[Any, Any]:
+    """The shapes of `trainer`'s training state (the seed axis included) and their layout over
+    `mesh`, as a training run lays them out: a program traced for them (the greedy evaluation at
+    the end of a run, `train.py eval`'s) is then the same program, a compile-cache hit.
+
+    `init_seeds`: the `trainer.init_seeds` object to trace, where the caller compiles that same
+    object later (jax reuses the trace); default a fresh one.
+    """
+    init_seeds = trainer.init_seeds if init_seeds is None else init_seeds
+    shapes = jax.eval_shape(init_seeds, training.seed_keys(trainer.config))
+    layout = sharding.train_state_shardings(shapes, mesh, trainer.config.num_envs, seed_axis=True)
+    return shapes, layout
 
 
 def restore_run(
