@@ -60,12 +60,12 @@ def test_every_cell_is_a_command_train_py_accepts():
         table1.row_of("nope")
 
 
-def _table(tmp_path: Path) -> list[str]:
+def _table(tmp_path: Path, parallel: int) -> list[str]:
     return [
         sys.executable, "-m", "mjx_reach.table1",
         # boxes fails at once (no detector there): the others go on, and the table says so.
-        "--cells", "state", "state-sparse+demos", "boxes", "--detector", str(tmp_path / "none"),
-        "--seeds", "2", "--episodes", "3", "--num-envs", "2", "--demos", "2",
+        "--cells", "state", "state-sparse", "boxes", "--detector", str(tmp_path / "none"),
+        "--seeds", "2", "--episodes", "3", "--num-envs", "2", "--parallel", str(parallel),
         f"--train-flags={TINY}",
         "--out", str(tmp_path / "cells"),
         "--doc", str(tmp_path / "TABLE1.md"),
@@ -76,7 +76,7 @@ def _table(tmp_path: Path) -> list[str]:
 def test_cut_short_table_resumes_only_the_missing_cells(tmp_path):
     first_result = tmp_path / "cells" / "state" / table1.RESULT
     # Cut short (as a device call that ends) once the first cell is done.
-    table = subprocess.Popen(_table(tmp_path), cwd=ROOT, start_new_session=True)
+    table = subprocess.Popen(_table(tmp_path, 1), cwd=ROOT, start_new_session=True)
     deadline = time.monotonic() + 400
     while not first_result.exists() and table.poll() is None and time.monotonic() < deadline:
         time.sleep(0.2)
@@ -84,15 +84,16 @@ def test_cut_short_table_resumes_only_the_missing_cells(tmp_path):
     os.killpg(table.pid, signal.SIGKILL)
     table.wait()
     kept = first_result.read_bytes()
-    assert not (tmp_path / "cells" / "state-sparse+demos" / table1.RESULT).exists()
+    assert not (tmp_path / "cells" / "state-sparse" / table1.RESULT).exists()
 
-    done = subprocess.run(_table(tmp_path), cwd=ROOT, capture_output=True, text=True)
+    # Both missing cells at once: boxes fails while state-sparse runs on.
+    done = subprocess.run(_table(tmp_path, 2), cwd=ROOT, capture_output=True, text=True)
 
     assert done.returncode == 2, done.stderr[-3000:]
     assert "1 cells already finished (state), 2 to run" in done.stdout
     assert "table1: cell boxes failed (exit 2)" in done.stderr
     assert "error: table1: 1 cells failed (boxes)" in done.stderr
-    assert (tmp_path / "cells" / "state-sparse+demos" / table1.RESULT).exists()
+    assert (tmp_path / "cells" / "state-sparse" / table1.RESULT).exists()
     assert "table1: state:" not in done.stdout  # not started again
     assert first_result.read_bytes() == kept
     # The metrics' last row is the greedy evaluation's, which has no wall clock of its own.
@@ -102,7 +103,7 @@ def test_cut_short_table_resumes_only_the_missing_cells(tmp_path):
     assert len(rows) == len(table1.CELLS)
     assert sum("not run" in row for row in rows) == len(table1.CELLS) - 2
     assert "`python train.py --num-envs 2 --episodes 3 --seeds 2" in doc
-    assert "`python train.py --reward sparse" in doc and "--demos 2 --demo-mode separate" in doc
+    assert "`python train.py --reward sparse --num-envs 2" in doc
     assert (tmp_path / "table1.png").read_bytes()[:4] == b"\x89PNG"
 
 
