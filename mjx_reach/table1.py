@@ -358,9 +358,10 @@ def write_report(args: Table1Args) -> None:
         f"{' / '.join(marks)} episodes beside the paper's 10k / 20k / 30k. Greedy: the greedy "
         "policy on fresh episodes at the end (where the run measured it). Episodes to 95%: the "
         "first epoch with a full window of episodes at >= 95%, mean over the seeds that reached "
-        "it. Training time: the seconds the cell's train.py processes spent training (summed over "
-        "the device calls it took; compiling and the final evaluation not counted), with, in "
-        "brackets, how many cells shared the device at most (`--parallel`). The rows after the "
+        "it. Training time: the seconds the cell's train.py processes spent training, their "
+        "compiles included and their start-up and final evaluation not, summed over the device "
+        "calls it took; in brackets, how many cells shared the device at most (`--parallel`). "
+        "The rows after the "
         "paper's six are not the paper's (docs/RESULTS.md says how each "
         "departs from it); their paper columns are those of the paper's row each changes.",
         "",
