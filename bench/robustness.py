@@ -196,7 +196,7 @@ def compile_program(
 
 def abstract_agents(trainer: training.Trainer) -> Any:
     """Shapes and dtypes of the run's agents (seed axis first), as its checkpoint holds them."""
-    return jax.eval_shape(trainer.init_seeds, training.seed_keys(trainer.config)).agent
+    return runs.state_shapes(trainer).agent
 
 
 def training_record(run: Run) -> dict[str, Any] | None:

@@ -5,7 +5,10 @@ process: it compiles one epoch of collect + update steps from a warm replay buff
 `bench/pixel_epoch.py`'s epoch C or D, as `train.py` runs it) and times the best of
 `--repeats`. The baseline (no flags beyond the environment's) runs first and again last, so a
 drift of the machine shows as a gap between its two rows. A variant XLA refuses (an unknown
-flag aborts the process) is reported and the rest go on.
+flag aborts the process) is reported and the rest go on. Each row ends with a fingerprint of
+the agent's parameters after its epochs (the same seed and epochs in every child): two rows
+with the same flags and different fingerprints mean the device's program is not reproducible
+run to run.
 
     python bench/xla_flags.py --pipeline state --updates-per-step 64     # GPU: state's recipe
     python bench/xla_flags.py --pipeline curl                            # GPU: curl's defaults
@@ -16,11 +19,14 @@ flag aborts the process) is reported and the rest go on.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import subprocess
 import sys
 import time
+
+import numpy as np
 
 VARIANTS = {
     "base": "",
@@ -29,6 +35,9 @@ VARIANTS = {
     "CONDITIONAL,WHILE --xla_gpu_graph_min_graph_size=1",
     "no-graphs": "--xla_gpu_enable_command_buffer=",
     "triton-gemm": "--xla_gpu_triton_gemm_any=true",
+    # Bitwise-reproducible GPU programs (no atomics in reductions and scatters, no autotuning):
+    # name it twice (`--variants deterministic deterministic`) to see its fingerprints agree.
+    "deterministic": "--xla_gpu_deterministic_ops=true",
     "while-graphs+triton": "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,"
     "CUDNN,CONDITIONAL,WHILE --xla_gpu_graph_min_graph_size=1 --xla_gpu_triton_gemm_any=true",
     # CPU only: what platform.py sets, turned back on (a check that variants reach XLA).
@@ -63,6 +72,9 @@ def child(args: argparse.Namespace) -> None:
     if not float(metrics["train/updating"].mean()) > 0:
         raise RuntimeError("the timed epochs did not update: the replay did not warm up")
     device = jax.devices()[0]
+    agent = (state.agent.actor_params, state.agent.critic_params, state.agent.log_alpha)
+    leaves = jax.tree.leaves(jax.device_get(agent))
+    fingerprint = hashlib.sha256(b"".join(np.asarray(x).tobytes() for x in leaves)).hexdigest()
     print(
         json.dumps(
             {
@@ -71,6 +83,7 @@ def child(args: argparse.Namespace) -> None:
                 "epoch_s": best,
                 "env_steps_per_s": args.steps * args.num_envs / best,
                 "updates_per_s": args.steps * args.updates_per_step / best,
+                "fingerprint": fingerprint[:12],
             }
         )
     )
@@ -123,7 +136,9 @@ def main() -> None:
         flush=True,
     )
     rows = []
-    for label, name in [("base", "base"), *[(n, n) for n in names], ("base (again)", "base")]:
+    order = ["base", *names, "base"]
+    labels = [n if n not in order[:i] else f"{n} (again)" for i, n in enumerate(order)]
+    for label, name in zip(labels, order, strict=True):
         result = run_variant(name, argv)
         rows.append((label, result))
         if "error" in result:
@@ -132,7 +147,8 @@ def main() -> None:
         print(
             f"  {label:<22} epoch {result['epoch_s']:.3f} s  {result['env_steps_per_s']:>10,.1f} "
             f"env steps/s  {result['updates_per_s']:>9,.1f} updates/s  first epoch "
-            f"{result['first_epoch_s']:.1f} s  [{result['device']}]",
+            f"{result['first_epoch_s']:.1f} s  params {result['fingerprint']}  "
+            f"[{result['device']}]",
             flush=True,
         )
     base = rows[0][1].get("epoch_s")

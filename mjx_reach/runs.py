@@ -184,6 +184,16 @@ def trainer_from_json(config: dict[str, Any], run_dir: Path) -> training.Trainer
     )
 
 
+def state_shapes(
+    trainer: training.Trainer,
+    init_seeds: Callable[[jax.Array], training.TrainState] | None = None,
+) -> training.TrainState:
+    """The shapes of `trainer`'s training state, the seed axis included (`init_seeds` traced,
+    default `trainer.init_seeds`)."""
+    init_seeds = trainer.init_seeds if init_seeds is None else init_seeds
+    return jax.eval_shape(init_seeds, training.seed_keys(trainer.config))
+
+
 def state_layout(
     trainer: training.Trainer,
     mesh: jax.sharding.Mesh,
@@ -196,8 +206,7 @@ def state_layout(
     `init_seeds`: the `trainer.init_seeds` object to trace, where the caller compiles that same
     object later (jax reuses the trace); default a fresh one.
     """
-    init_seeds = trainer.init_seeds if init_seeds is None else init_seeds
-    shapes = jax.eval_shape(init_seeds, training.seed_keys(trainer.config))
+    shapes = state_shapes(trainer, init_seeds)
     layout = sharding.train_state_shardings(shapes, mesh, trainer.config.num_envs, seed_axis=True)
     return shapes, layout
 
@@ -219,8 +228,8 @@ def restore_run(
             says whether the state has the seed axis.
         shardings: the layout to read into (`sharding.train_state_shardings(..., seed_axis=True)`);
             None for the default device.
-        shapes: `jax.eval_shape(trainer.init_seeds, ...)` where the caller has it (else traced
-            here).
+        shapes: `state_shapes(trainer)` (or `state_layout`'s) where the caller has it (else
+            traced here).
 
     Returns:
         `(state, step)`.
@@ -230,7 +239,7 @@ def restore_run(
     """
     version = config.get("version")
     if shapes is None:
-        shapes = jax.eval_shape(trainer.init_seeds, training.seed_keys(trainer.config))
+        shapes = state_shapes(trainer)
     phase = shapes.demo_phase
     saved_shardings = shardings
     if version in INIT_DEMO_VERSIONS:  # saved without a demo phase: none to read

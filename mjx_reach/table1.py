@@ -2,7 +2,7 @@
 
     python -m mjx_reach.table1                       # the whole grid, 3 seeds, 3,000 episodes
     python -m mjx_reach.table1 --cells curl curl+demos --seeds 2
-    python -m mjx_reach.table1 --report-only         # rewrite docs/TABLE1.md from finished cells
+    python -m mjx_reach.table1 --report-only         # rewrite docs/TABLE1.md from the cells so far
 
 Each cell is one `train.py` run of all its seeds (`--seeds N`, one vmapped program), in
 `<out>/<cell>/run`, beside its `command.txt` and `train.log`. A cell is done once its
@@ -11,7 +11,8 @@ device call that ends) resumes from its last checkpoint on the next call, so a c
 the epochs since that checkpoint. The detector cells (`boxes`, `boxes-offset`, `pixel`) share
 one detector: the `--detector` given, or one trained once into `<out>/detector`; the
 `--true-boxes` cells need none. After every cell the table (`--doc`, default docs/TABLE1.md) and
-its figure are rewritten from every finished cell.
+its figure are rewritten from every finished cell, and from what the unfinished ones have logged
+(the milestones they reached, their last figure).
 
 The rows carry no recipe flags: each pipeline's measured recipe is train.py's default
 (`runs.sac_config`, `runs.demo_fraction`). The paper's 12 cells come first; the rows after them
@@ -128,7 +129,7 @@ class Table1Args:
     """Cells run at once, sharing the device (each allocates what it uses, not XLA's default 75%:
     the 3-seed state run peaked at 1.8 GB, the one-seed curl run at 5.1 GB; docs/PERFORMANCE.md)."""
     report_only: bool = False
-    """Run nothing: rewrite the table and figure from the finished cells."""
+    """Run nothing: rewrite the table and figure from the cells so far."""
 
 
 def row_of(cell: str) -> Row:
@@ -306,16 +307,10 @@ def cell_result(cell_dir: Path, episodes: int, wall_s: float, parallel: int) -> 
     wall clock and card of a finished cell that ran beside up to `parallel - 1` others."""
     columns = logs.read_metrics(cell_dir / RUN / logs.CSV_NAME)
     counts, rates = seed_curves(columns, "episodes"), seed_curves(columns, SUCCESS)
-    at = []
-    for milestone in (episodes / 3, 2 * episodes / 3, episodes):
-        # Each seed's figure at its first logged epoch with that many episodes.
-        row = np.argmax(counts >= milestone - 1e-9, axis=0)
-        at.append(rates[row, np.arange(rates.shape[1])].tolist())
+    at = milestone_rates(counts, rates, episodes)
     # A full window of 1,000 episodes (or the run's own, when shorter) before a rate counts.
     to_target = episodes_to_target(counts, rates, min(1000, episodes))
     greedy = columns.get("eval/success_rate")
-    log = (cell_dir / "train.log").read_text() if (cell_dir / "train.log").exists() else ""
-    card = re.findall(r"on \d+ x \w+ \(([^)]*)\)", log)
     return {
         "command": (cell_dir / "command.txt").read_text().strip(),
         "seeds": rates.shape[1],
@@ -326,15 +321,64 @@ def cell_result(cell_dir: Path, episodes: int, wall_s: float, parallel: int) -> 
         "wall_clock_s": wall_s,  # the last process's, compiling and evaluating included
         "train_wall_clock_s": train_seconds(columns["perf/wall_clock_s"]),
         "parallel": parallel,
-        "card": card[-1] if card else "unknown",
+        "card": _card(cell_dir),
     }
 
 
-def _cell_text(rates: list[float]) -> str:
+def milestone_rates(counts: np.ndarray, rates: np.ndarray, episodes: int) -> list[list | None]:
+    """Per seed, the success at its first logged epoch with 1/3, 2/3 and all of `episodes`
+    episodes; None for a milestone some seed has not reached (a cell cut short).
+    `counts`, `rates`: (epochs, seeds)."""
+    at = []
+    for milestone in (episodes / 3, 2 * episodes / 3, episodes):
+        reached = counts >= milestone - 1e-9
+        row = np.argmax(reached, axis=0)
+        at.append(rates[row, np.arange(rates.shape[1])].tolist() if reached.any(0).all() else None)
+    return at
+
+
+def partial_result(cell_dir: Path, episodes: int) -> dict | None:
+    """What a cell cut short before its end has logged (its milestones so far, its last
+    figure); None if it logged no epoch."""
+    path = cell_dir / RUN / logs.CSV_NAME
+    if not path.exists():
+        return None
+    columns = logs.read_metrics(path)
+    if "episodes" not in columns or SUCCESS not in columns:
+        return None
+    counts, rates = seed_curves(columns, "episodes"), seed_curves(columns, SUCCESS)
+    logged = np.isfinite(counts).all(axis=1) & np.isfinite(rates).all(axis=1)
+    if not logged.any():
+        return None
+    counts, rates = counts[logged], rates[logged]
+    return {
+        "at": milestone_rates(counts, rates, episodes),
+        "last_episodes": (float(counts[-1].min()), float(counts[-1].max())),
+        "last": rates[-1].tolist(),
+        "train_wall_clock_s": train_seconds(columns["perf/wall_clock_s"]),
+        "card": _card(cell_dir),
+    }
+
+
+def _card(cell_dir: Path) -> str:
+    """The device train.log names (`on 1 x gpu (NVIDIA H200)`), the last process's."""
+    log = (cell_dir / "train.log").read_text() if (cell_dir / "train.log").exists() else ""
+    card = re.findall(r"on \d+ x \w+ \(([^)]*)\)", log)
+    return card[-1] if card else "unknown"
+
+
+def _cell_text(rates: list[float] | None) -> str:
+    if rates is None:  # a milestone not reached
+        return ""
     values = 100 * np.asarray(rates)
     if values.size == 1:
         return f"{values[0]:.1f}%"
     return f"{values.mean():.1f}% ({values.min():.1f}-{values.max():.1f})"
+
+
+def _range_text(bounds: tuple[float, float]) -> str:
+    low, high = bounds
+    return f"{low:,.0f}" if low == high else f"{low:,.0f}-{high:,.0f}"
 
 
 def _paper_text(figures: tuple[float, float, float] | None) -> list[str]:
@@ -342,7 +386,8 @@ def _paper_text(figures: tuple[float, float, float] | None) -> list[str]:
 
 
 def write_report(args: Table1Args) -> None:
-    """Write `args.doc` and `args.figure` from every finished cell under `args.out`."""
+    """Write `args.doc` and `args.figure` from every cell under `args.out`: the finished ones,
+    and what the unfinished ones (cut short, or still running) have logged."""
     results = {}
     for cell in CELLS:
         path = args.out / cell / RESULT
@@ -361,6 +406,8 @@ def write_report(args: Table1Args) -> None:
         "it. Training time: the seconds the cell's train.py processes spent training, their "
         "compiles included and their start-up and final evaluation not, summed over the device "
         "calls it took; in brackets, how many cells shared the device at most (`--parallel`). "
+        "An unfinished cell (cut short, or still running) gives the milestones it reached, and "
+        "its last figure with its seeds' episodes. "
         "The rows after the "
         "paper's six are not the paper's (docs/RESULTS.md says how each "
         "departs from it); their paper columns are those of the paper's row each changes.",
@@ -373,8 +420,18 @@ def write_report(args: Table1Args) -> None:
         row, demos = row_of(cell), cell.endswith("+demos")
         paper = _paper_text(row.paper_demos if demos else row.paper)
         result = results.get(cell)
-        if result is None:
+        partial = None if result else partial_result(args.out / cell, e)
+        if result is None and partial is None:
             ours, extra = ["not run"] * 3, ["", "", "", ""]
+        elif result is None:  # cut short or running: the milestones it reached, its last epoch
+            ours = [_cell_text(r) for r in partial["at"]]
+            last, at = _cell_text(partial["last"]), _range_text(partial["last_episodes"])
+            extra = [
+                f"unfinished: {last} at {at}",
+                "",
+                f"{partial['train_wall_clock_s']:.0f} s so far",
+                partial["card"],
+            ]
         else:
             ours = [_cell_text(r) for r in result["at"]]
             reached = [x for x in result["episodes_to_95"] if x is not None]
@@ -406,6 +463,17 @@ def write_report(args: Table1Args) -> None:
     _plot(args, results)
 
 
+def seed_band(counts: np.ndarray, rates: np.ndarray, points: int = 200) -> tuple:
+    """Every seed's success on one grid of episodes, up to the fewest any seed ran: (grid,
+    (points, seeds)). Seeds that succeed end their episodes sooner and log more of them per
+    epoch, so their rows do not line up. `counts`, `rates`: (epochs, seeds)."""
+    logged = np.isfinite(counts).all(axis=1) & np.isfinite(rates).all(axis=1)
+    counts, rates = counts[logged], rates[logged]
+    grid = np.linspace(0.0, counts[-1].min(), points)
+    on_grid = [np.interp(grid, counts[:, k], rates[:, k]) for k in range(rates.shape[1])]
+    return grid, np.stack(on_grid, axis=1)
+
+
 def _plot(args: Table1Args, results: dict) -> None:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -417,12 +485,16 @@ def _plot(args: Table1Args, results: dict) -> None:
         axes = figure.add_subplot(2, panels, i + 1)
         for suffix, colour in (("", "tab:blue"), ("+demos", "tab:orange")):
             cell = row.name + suffix
-            if cell not in results:
+            path = args.out / cell / RUN / logs.CSV_NAME
+            if cell not in results and partial_result(args.out / cell, args.episodes) is None:
                 continue
-            columns = logs.read_metrics(args.out / cell / RUN / logs.CSV_NAME)
-            x, rates = columns["episodes"], seed_curves(columns, SUCCESS)
+            columns = logs.read_metrics(path)
+            x, rates = seed_band(seed_curves(columns, "episodes"), seed_curves(columns, SUCCESS))
             label = "with demos" if suffix else "no demos"
-            axes.plot(x, rates.mean(axis=1), color=colour, label=label)
+            finished = cell in results
+            label += "" if finished else " (unfinished)"
+            style = "-" if finished else "--"
+            axes.plot(x, rates.mean(axis=1), style, color=colour, label=label)
             axes.fill_between(x, rates.min(axis=1), rates.max(axis=1), color=colour, alpha=0.2)
         axes.set_title(row.label, fontsize=9)
         axes.set_ylim(-0.02, 1.02)

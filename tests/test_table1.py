@@ -111,3 +111,34 @@ def test_training_time_sums_every_process_of_a_resumed_run():
     # Two processes (the second resumed, its clock from zero again); NaN: evaluation rows.
     wall_clock = np.array([1.0, 2.0, np.nan, 0.5, 3.0, np.nan])
     assert table1.train_seconds(wall_clock) == 5.0
+
+
+def test_an_unfinished_cell_shows_what_it_reached(tmp_path):
+    # Two seeds cut short at 2,400 and 2,500 of 3,000 episodes: the 1k and 2k columns, no 3k.
+    run = tmp_path / "cells" / "curl" / table1.RUN
+    run.mkdir(parents=True)
+    (run.parent / "train.log").write_text("train.py: curl on 1 x gpu (NVIDIA H200)\n")
+    header = "step,episodes,episodes/seed0,episodes/seed1,episode/success_rate,"
+    header += "episode/success_rate/seed0,episode/success_rate/seed1,perf/wall_clock_s"
+    rows = ["1,1000,900,1100,0.15,0.1,0.2,10", "2,2050,2100,2000,0.6,0.5,0.7,20"]
+    rows.append("3,2450,2400,2500,0.7,0.6,0.8,30")
+    (run / "metrics.csv").write_text("\n".join([header, *rows]) + "\n")
+    args = table1.Table1Args(
+        out=tmp_path / "cells", doc=tmp_path / "TABLE1.md", figure=tmp_path / "t.png"
+    )
+    table1.write_report(args)
+    row = next(line for line in args.doc.read_text().splitlines() if "CURL | no |" in line)
+    cells = [c.strip() for c in row.split("|")[1:-1]]
+    # 1k: seed 0 first reaches it at 2,100 episodes (50%), seed 1 at 1,100 (20%).
+    assert cells[2:5] == ["35.0% (20.0-50.0)", "60.0% (50.0-70.0)", ""]
+    assert cells[8] == "unfinished: 70.0% (60.0-80.0) at 2,400-2,500"
+    assert cells[10:] == ["30 s so far", "NVIDIA H200"]
+
+
+def test_the_figure_puts_every_seed_on_its_own_episodes():
+    # Seed 1 succeeds, so its epochs log more episodes; NaN: a greedy evaluation row.
+    counts = np.array([[0.0, 0.0], [100.0, 300.0], [200.0, 600.0], [np.nan, np.nan]])
+    rates = np.array([[0.0, 0.0], [0.2, 0.6], [0.4, 1.0], [np.nan, np.nan]])
+    grid, on_grid = table1.seed_band(counts, rates, points=3)
+    np.testing.assert_allclose(grid, [0.0, 100.0, 200.0])  # up to the fewest episodes
+    np.testing.assert_allclose(on_grid, [[0.0, 0.0], [0.2, 0.2], [0.4, 0.4]])
