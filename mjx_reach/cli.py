@@ -63,7 +63,8 @@ class TrainArgs:
     updates_per_step: int | None = None
     """Gradient updates per env step; default the preset's (4 on a CPU, 16 on a GPU), except on
     a GPU for the pipelines that store no frames (state, boxes, boxes-offset, pixel): 64, or 32
-    with --reward sparse (their measured recipes, docs/RESULTS.md)."""
+    with --reward sparse, 16 with --reward sparse and cloned demos (their measured recipes,
+    docs/RESULTS.md)."""
     init_alpha: float | None = None
     """Initial temperature alpha; default the preset's 0.2, except 0.01 for --reward sparse: its
     reward of 1 per success is 100x smaller than the continuous bonus, and at 0.2 the entropy

@@ -45,6 +45,11 @@ GPU_UPDATES_PER_STEP = {"continuous": 64, "sparse": 32}
 docs/RESULTS.md (state 99.9% and pixel 98.7% at 3,000 episodes with 64; sparse state with 32).
 The CPU preset keeps its 4 (64 would be 16 times the gradient steps of `python train.py`), and
 the frame pipelines the preset's 16."""
+GPU_SPARSE_CLONING_UPDATES_PER_STEP = 16
+"""The same with a sparse reward and cloned demos: at 32 the critic overestimates late (mean Q
+past 1.0, the most a sparse return can be) and the run falls from 99.8% to 66.7% by 3,000
+episodes (state, `--preset gpu`, seed 2, on a CPU; the GPU table's cell fell to 95.3%); at 16,
+seeds 0-2 ended at 100.0%, 100.0% and 99.8%, mean Q at most 0.91 (docs/RESULTS.md)."""
 SPARSE_DEMO_FRACTION = 0.5  # default demo share of every batch with a sparse reward
 DEMO_BC_WEIGHT = 10.0
 """Default behaviour cloning of the demos in their own buffer, for the pipelines that clone them
@@ -98,7 +103,8 @@ def sac_config(
     - a pipeline that stores frames: `buffer_size` at most 1e5 (a 64x64 two-camera frame is
       24.6 kB: 2.5 GB);
     - the GPU's preset (`gpu`, or `default` on a GPU), a pipeline that stores no frames:
-      `updates_per_step` of `GPU_UPDATES_PER_STEP`.
+      `updates_per_step` of `GPU_UPDATES_PER_STEP`, or `GPU_SPARSE_CLONING_UPDATES_PER_STEP`
+      with a sparse reward and cloned demos.
 
     Args:
         pipeline, reward: as `TrainConfig.pipeline` and `EnvConfig.reward`.
@@ -121,7 +127,10 @@ def sac_config(
         # The detector pipelines render too, but store 8 to 16 floats a step: the preset's.
         defaults["buffer_size"] = min(base.buffer_size, PIXEL_BUFFER_SIZE)
     elif _gpu_recipe(preset):
-        defaults["updates_per_step"] = GPU_UPDATES_PER_STEP[reward]
+        cloning = reward == "sparse" and given.get("bc_weight", defaults.get("bc_weight"))
+        defaults["updates_per_step"] = (
+            GPU_SPARSE_CLONING_UPDATES_PER_STEP if cloning else GPU_UPDATES_PER_STEP[reward]
+        )
     return dataclasses.replace(base, **{**defaults, **given})
 
 

@@ -86,6 +86,11 @@ def test_pipeline_recipes_are_the_defaults_unless_given(monkeypatch, backend):
         cloned = runs.sac_config(pipeline, "continuous", separate_demos=True)
         assert cloned.bc_weight == runs.DEMO_BC_WEIGHT
         assert cloned.target_entropy == runs.BC_TARGET_ENTROPY
+        # Fewer updates with the sparse reward and cloned demos (its critic overestimates at 32).
+        sparse = runs.sac_config(pipeline, "sparse", separate_demos=True).updates_per_step
+        assert sparse == (runs.GPU_SPARSE_CLONING_UPDATES_PER_STEP if gpu else preset)
+        given = runs.sac_config(pipeline, "sparse", separate_demos=True, bc_weight=0.0)
+        assert given.updates_per_step == (runs.GPU_UPDATES_PER_STEP["sparse"] if gpu else preset)
     off = runs.sac_config("pixel", "continuous", separate_demos=True, bc_weight=0.0)
     assert off.bc_weight == 0.0 and off.target_entropy is None
     for pipeline, separate in (("pixel", False), ("state", False), ("curl", True), ("image", True)):
