@@ -4,10 +4,12 @@
 #   bash bench/gpu_robustness.sh random      # the same trained with --randomize default
 #   bash bench/gpu_robustness.sh throughput  # Pallas (Triton) vs JAX frames under randomisation,
 #                                            # and env steps/s randomised against clean
-# A run's checkpoint (3 seeds x 2.5 GB of replay) cannot come back and each call starts on a bare
-# machine, so each training call also scores its run: bench/robustness.py starts beside train.py,
-# compiles every condition's program while it trains (once its config.json is written, after its
-# init), and restores the checkpoint once train.py has exited. Into $OUT as they come:
+#   bash bench/gpu_robustness.sh ablate      # one-seed runs, each with some parts of `default`
+# A run's checkpoint (3 seeds x 2.5 GB of replay) cannot come back, so each training call also
+# scores its run: bench/robustness.py starts beside train.py, compiles every condition's program
+# while it trains (once its config.json is written, after its init), and restores the checkpoint
+# once train.py has exited. A run cut short by its time limit goes on from its checkpoint (every
+# 5 epochs) when the same call is made again while the machine is still warm. Into $OUT as they come:
 # robustness_<name>.jsonl (a line per condition as it finishes), <name>.csv (the training curve),
 # robustness_<name>.md and logs.txt (log tails). Then, on this side:
 #   python bench/robustness.py --report runs/gpu/robustness_clean.jsonl runs/gpu/robustness_random.jsonl
@@ -19,14 +21,21 @@ EPISODES=${EPISODES:-1000}
 stamp() { echo "$(date +%T) $*" | tee -a "$OUT/logs.txt"; }
 
 robustness_run() {  # name, more train.py flags
-  local name=$1 run=/tmp/r/$1
+  local name=$1 run=/tmp/r/$1 resume=()
   shift
-  rm -rf "$run"
-  stamp "$name: train.py ${CARD[*]} --seeds 3 $*, and bench/robustness.py beside it"
+  # A run the last call cut short (this machine still warm) goes on from its checkpoint.
+  if [ "$(cat "$run/train.exit" 2>/dev/null)" = 124 ] && [ -d "$run/checkpoints" ]; then
+    resume=(--resume)
+    rm -f "$run/train.exit"
+  else
+    rm -rf "$run"
+  fi
+  stamp "$name: train.py ${CARD[*]} --seeds 3 $* ${resume[*]}, and bench/robustness.py beside it"
   # Two processes on the GPU: XLA's default share of 75% each would not fit both.
   (
     XLA_PYTHON_CLIENT_MEM_FRACTION=0.55 timeout 460 python3 train.py "${CARD[@]}" --seeds 3 "$@" \
-      --checkpoint-every 0 --eval-episodes 0 --logdir "$run" > "/tmp/r/$name.log" 2>&1
+      "${resume[@]}" --checkpoint-every 5 --eval-episodes 0 --logdir "$run" \
+      >> "/tmp/r/$name.log" 2>&1
     status=$?
     mkdir -p "$run"
     [ -f "$run/metrics.csv" ] && cp "$run/metrics.csv" "$OUT/$name.csv"
@@ -49,19 +58,39 @@ case "${1:-}" in
   random)
     robustness_run random --randomize default
     ;;
+  ablate)
+    # Which part slows learning under --randomize default: four one-seed runs at once (seed 0,
+    # whose clean curve is seed0 of `clean`), each curve into $OUT/ablate_<name>.csv.
+    stamp "ablate: 4 one-seed curl runs at once, parts of --randomize default"
+    runs=(
+      "camera --randomize-only camera"
+      "colours --randomize-only ball robot floor"
+      "light_image --randomize-only light image"
+      "all_demos --demos 256 --demo-mode separate"
+    )
+    for spec in "${runs[@]}"; do
+      read -r name flags <<< "$spec"
+      # shellcheck disable=SC2086  # flags: several words on purpose
+      XLA_PYTHON_CLIENT_MEM_FRACTION=0.2 train_run "ablate_$name" 520 "${CARD[@]}" \
+        --episodes 3000 --randomize default $flags --eval-episodes 0 &
+    done
+    wait
+    stamp "done"
+    ;;
   throughput)
     stamp "render_only: Pallas against the JAX caster, clean and under the distractor preset"
     timeout 200 python3 bench/render_only.py --num-envs 256 --backends jax pallas \
       --randomize distractor --steps 5 --repeats 3 --no-kernel-only > /tmp/r/render_only.log 2>&1
     keep_log render_only 20
     stamp "env_throughput: --randomize default"
-    timeout 340 python3 bench/env_throughput.py --num-envs 1024 8192 --randomize default \
+    # 1,024 envs measured (docs/PERFORMANCE.md); the five columns of 8,192 fill the call alone.
+    timeout 380 python3 bench/env_throughput.py --num-envs "${ENVS:-8192}" --randomize default \
       > /tmp/r/env_throughput.log 2>&1
     keep_log env_throughput 20
     stamp "done"
     ;;
   *)
-    echo "usage: bash bench/gpu_robustness.sh clean|random|throughput" >&2
+    echo "usage: bash bench/gpu_robustness.sh clean|random|throughput|ablate" >&2
     exit 2
     ;;
 esac

@@ -10,9 +10,11 @@ Four epochs of the same size are compiled and timed, each as `train.py` runs it 
 
 so physics = A, rendering = B - A, SAC = C - A, encoders = D - B - (C - A), and D is the
 epoch's env steps/s and updates/s. Collect-only epochs keep `min_replay_size` out of reach.
+D is timed first and every epoch is printed as it comes (a call cut short keeps them);
+`--epochs D` times D alone (about a quarter of the compiling).
 
     python bench/pixel_epoch.py --pipeline curl --num-envs 64      # GPU
-    python bench/pixel_epoch.py --pipeline curl --num-envs 64 --compute-dtype bfloat16
+    python bench/pixel_epoch.py --pipeline curl --num-envs 64 --epochs D --compute-dtype bfloat16
     python bench/pixel_epoch.py --pipeline image --num-envs 4 --batch-size 16 \
         --updates-per-step 2 --steps 10 --image-size 16           # a CPU check of the script
 """
@@ -84,6 +86,13 @@ def main() -> None:
         default="float32",
         help="the curl encoders' compute dtype (CurlConfig.compute_dtype; curl pipeline only)",
     )
+    parser.add_argument(
+        "--epochs",
+        nargs="+",
+        choices=tuple("ABCD"),
+        default=list("ABCD"),
+        help="which epochs to time (D alone: the epoch's env steps/s and updates/s)",
+    )
     args = parser.parse_args()
     backend = args.render_backend or ("pallas" if jax.default_backend() == "gpu" else "jax")
     env_config = EnvConfig(image_size=args.image_size, render_backend=backend)
@@ -95,31 +104,41 @@ def main() -> None:
             pipeline, args.num_envs, args.steps, config, env_config, args.compute_dtype
         )
 
-    t = {
-        "A": time_epoch(trainer("state", cold), args.repeats),
-        "B": time_epoch(trainer(args.pipeline, cold), args.repeats),
-        "C": time_epoch(trainer("state", sac_config), args.repeats),
-        "D": time_epoch(trainer(args.pipeline, sac_config), args.repeats),
+    device = jax.devices()[0]
+    print(
+        f"{args.pipeline} epoch on {device.platform} ({device.device_kind}): {args.num_envs} "
+        f"envs x {args.steps} steps, {args.updates_per_step} updates of batch {args.batch_size} "
+        f"per step, {args.image_size}px frames, {backend} renderer, {args.compute_dtype} encoders",
+        flush=True,
+    )
+    # D first and each printed as it comes: a run cut short keeps the epoch's own figures.
+    builds = {
+        "D": (args.pipeline, sac_config),
+        "A": ("state", cold),
+        "B": (args.pipeline, cold),
+        "C": ("state", sac_config),
     }
+    t = {}
+    for name in sorted(args.epochs, key="DABC".index):
+        start = time.perf_counter()
+        t[name] = time_epoch(trainer(*builds[name]), args.repeats)
+        spent = time.perf_counter() - start
+        line = f"  epoch {name}: {t[name]:.3f} s (compile and timing {spent:.0f} s)"
+        if name == "D":
+            steps = args.steps * args.num_envs
+            updates = args.steps * args.updates_per_step
+            line += f" = {steps / t['D']:,.1f} env steps/s, {updates / t['D']:,.1f} updates/s"
+        print(line, flush=True)
+    if set(t) != set("ABCD"):
+        return
     parts = {
         "physics": t["A"],
         "rendering": t["B"] - t["A"],
         "SAC (MLP updates)": t["C"] - t["A"],
         "encoders in the updates": t["D"] - t["B"] - (t["C"] - t["A"]),
     }
-    steps = args.steps * args.num_envs
-    updates = args.steps * args.updates_per_step
-    device = jax.devices()[0]
-    print(
-        f"{args.pipeline} epoch on {device.platform} ({device.device_kind}): {args.num_envs} "
-        f"envs x {args.steps} steps, {args.updates_per_step} updates of batch {args.batch_size} "
-        f"per step, {args.image_size}px frames, {backend} renderer, {args.compute_dtype} encoders"
-    )
-    rate = f"{steps / t['D']:,.1f} env steps/s, {updates / t['D']:,.1f} updates/s"
-    print(f"  epoch: {t['D']:.3f} s = {rate}")
     for name, seconds in parts.items():
         print(f"  {name:<24} {seconds:8.3f} s  {100 * seconds / t['D']:5.1f}%")
-    print("  (epochs: " + ", ".join(f"{k} {v:.3f} s" for k, v in t.items()) + ")")
 
 
 if __name__ == "__main__":

@@ -82,31 +82,56 @@ def time_renderer(fn, out_of, template, poses, steps: int, repeats: int):
     return rate, num_envs * steps / min(times), compile_s
 
 
-def check_pallas(m, size, template, pallas, look=None) -> list[str]:
-    """Pallas frames against the JAX caster's on this device, one line per renderer: seg
-    agreement, the depth check of the tests (`render_pallas.depth_agrees`: the depth of a ray
-    within RAY_SLACK), and the smallest ray slack that covers every same-geom pixel; `look`:
-    the envs' `render.Look` (None: the scene's own)."""
+def compare(name: str, got, ref, slacks: dict[float, np.ndarray]) -> str:
+    """One check line: `got`'s frames against `ref`'s (seg, the depth check of the tests, the
+    smallest ray slack of `slacks` that covers every same-geom pixel, rgb)."""
+    same = got.seg == ref.seg
+    rel = np.abs(got.depth - ref.depth)[same] / ref.depth[same]
+    covers = [a for a in ANGLES if np.all(render_pallas.depth_agrees(got, ref, slacks[a])[same])]
+    ok = np.mean(same) >= 0.999 and render_pallas.RAY_SLACK in covers
+    return (
+        f"check {name}: seg agrees on {np.mean(same):.5%} of pixels; depth rel err <= "
+        f"{render_pallas.DEPTH_RTOL:g} on {np.mean(rel <= render_pallas.DEPTH_RTOL):.4%} of "
+        f"same-geom pixels (max {rel.max(initial=0):.2e}), every one a ray within "
+        f"{f'{covers[0]:g} rad' if covers else f'more than {ANGLES[-1]:g} rad'}; rgb equal "
+        f"on {np.mean(np.all(got.rgb == ref.rgb, axis=-1)):.4%}, "
+        f"{len(np.unique(ref.seg)) - 1} geoms in view: {'OK' if ok else 'MISMATCH'}"
+    )
+
+
+def check_pallas(m, size, template, pallas, look=None, host_check=None) -> list[str]:
+    """Pallas frames against the JAX caster's on this device, one line per renderer (`compare`);
+    `look`: the envs' `render.Look` (None: the scene's own). Off the CPU, both renderers are also
+    checked against the JAX caster on the host's CPU (float32 throughout: no TF32 products), and
+    the device's caster again under `jax.default_matmul_precision("highest")`, so a mismatch
+    says which renderer is off (`host_check`: do that or not; None: off the CPU only)."""
     batch = renderers.make_batch_renderer(m, size, size, len(template.qpos), cameras=CAMERAS)
     caster = jax.jit(lambda data: batch(data, look))
     ref = jax.device_get(caster(template))
     slacks = {a: np.asarray(render_pallas.depth_slack(caster, template, a)) for a in ANGLES}
-    lines = []
-    for name, pr in pallas.items():
-        got = jax.device_get(jax.jit(pr)(template, look))
-        same = got.seg == ref.seg
-        rel = np.abs(got.depth - ref.depth)[same] / ref.depth[same]
-        covers = [
-            a for a in ANGLES if np.all(render_pallas.depth_agrees(got, ref, slacks[a])[same])
-        ]
-        ok = np.mean(same) >= 0.999 and render_pallas.RAY_SLACK in covers
+    got = {name: jax.device_get(jax.jit(pr)(template, look)) for name, pr in pallas.items()}
+    lines = [compare(name, frames, ref, slacks) for name, frames in got.items()]
+    if not (jax.default_backend() != "cpu" if host_check is None else host_check):
+        return lines
+    cpu = jax.devices("cpu")[0]
+    with jax.default_device(cpu):
+        on_cpu = jax.device_put((template, look), cpu)
+        host = renderers.make_batch_renderer(m, size, size, len(template.qpos), cameras=CAMERAS)
+        host_caster = jax.jit(lambda data: host(data, on_cpu[1]))
+        host_ref = jax.device_get(host_caster(on_cpu[0]))
+        host_slacks = {
+            a: np.asarray(render_pallas.depth_slack(host_caster, on_cpu[0], a)) for a in ANGLES
+        }
+    with jax.default_matmul_precision("highest"):
+        highest = jax.device_get(jax.jit(lambda data: batch(data, look))(template))
+    platform = jax.default_backend()
+    for name, frames in {
+        f"jax caster on {platform}": ref,
+        f"jax caster on {platform}, matmul precision highest": highest,
+        **got,
+    }.items():
         lines.append(
-            f"check {name}: seg agrees on {np.mean(same):.5%} of pixels; depth rel err <= "
-            f"{render_pallas.DEPTH_RTOL:g} on {np.mean(rel <= render_pallas.DEPTH_RTOL):.4%} of "
-            f"same-geom pixels (max {rel.max(initial=0):.2e}), every one a ray within "
-            f"{f'{covers[0]:g} rad' if covers else f'more than {ANGLES[-1]:g} rad'}; rgb equal "
-            f"on {np.mean(np.all(got.rgb == ref.rgb, axis=-1)):.4%}, "
-            f"{len(np.unique(ref.seg)) - 1} geoms in view: {'OK' if ok else 'MISMATCH'}"
+            compare(f"{name} against the jax caster on the cpu", frames, host_ref, host_slacks)
         )
     return lines
 

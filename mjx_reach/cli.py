@@ -96,6 +96,8 @@ class TrainArgs:
     `distractor` adds a second, green ball (ranges: docs/RANDOMIZE.md)."""
     randomize_scale: float = 1.0
     """Every --randomize range times this."""
+    randomize_only: tuple[Part, ...] = ()
+    """Only these parts of --randomize (e.g. camera, or ball robot floor); default all."""
     logdir: Path | None = None
     """Run directory (logs, checkpoints, plot); default runs/<pipeline>-<reward>-<time>."""
     checkpoint_every: int = 10
@@ -207,7 +209,7 @@ def build_configs(args: TrainArgs) -> tuple[training.TrainConfig, EnvConfig, sac
     env_config = EnvConfig(
         reward=args.reward,
         render_backend=runs.resolve_backend(args.render_backend),
-        randomize=randomize.resolve(args.randomize, args.randomize_scale),
+        randomize=randomize.resolve(args.randomize, args.randomize_scale, args.randomize_only),
     )
     return flags.checked(), env_config, sac_config
 

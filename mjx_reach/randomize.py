@@ -208,8 +208,8 @@ def resolve(
     if only:
         if not config.enabled:
             raise ValueError(
-                f"randomising only {', '.join(only)} needs ranges: name a preset other than off "
-                "(or a run trained with randomisation)"
+                f"randomising only {', '.join(only)} needs ranges: name a --randomize preset other "
+                "than off (or a run trained with randomisation)"
             )
         config = config.only(only)
     return config.scaled(scale) if scale != 1.0 else config

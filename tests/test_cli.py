@@ -131,6 +131,7 @@ def _broken_copy(run: Path, dest: Path) -> tuple[Path, Path]:
         ),
         (["--randomize", "default"], ["--randomize", "state pipeline"]),
         (["--pipeline", "curl", "--randomize", "default", "--randomize-scale", "-1"], ["scale"]),
+        (["--pipeline", "curl", "--randomize-only", "camera"], ["only camera", "--randomize"]),
     ],
 )
 def test_train_rejects_bad_values(capsys, tmp_path, flags, words):
@@ -198,6 +199,8 @@ def test_randomize_flags_give_the_env_its_ranges():
     args = TrainArgs(TrainFlags(pipeline="curl"), randomize="default", randomize_scale=1.5)
     _, env_config, _ = build_configs(args)
     assert env_config.randomize == randomize.PRESETS["default"].scaled(1.5)
+    parts = dataclasses.replace(args, randomize_only=("camera", "floor"))
+    assert build_configs(parts)[1].randomize == env_config.randomize.only(["camera", "floor"])
     clean = eval_env_config(EvalArgs(checkpoint=Path("run")), env_config)
     assert clean == dataclasses.replace(env_config, randomize=randomize.RandomizeConfig())
     light = EvalArgs(checkpoint=Path("run"), randomize="train", randomize_only=("light",))
