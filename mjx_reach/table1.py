@@ -416,11 +416,15 @@ def write_report(args: Table1Args) -> None:
         "| episodes to 95% | greedy | training time | card |",
         "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
     ]
+    partials = {
+        cell: partial
+        for cell in CELLS
+        if cell not in results and (partial := partial_result(args.out / cell, e)) is not None
+    }
     for cell in CELLS:
         row, demos = row_of(cell), cell.endswith("+demos")
         paper = _paper_text(row.paper_demos if demos else row.paper)
-        result = results.get(cell)
-        partial = None if result else partial_result(args.out / cell, e)
+        result, partial = results.get(cell), partials.get(cell)
         if result is None and partial is None:
             ours, extra = ["not run"] * 3, ["", "", "", ""]
         elif result is None:  # cut short or running: the milestones it reached, its last epoch
@@ -460,7 +464,7 @@ def write_report(args: Table1Args) -> None:
     lines += ["", f"![success over episodes, a panel per row]({args.figure.name})", ""]
     args.doc.parent.mkdir(parents=True, exist_ok=True)
     args.doc.write_text("\n".join(lines))
-    _plot(args, results)
+    _plot(args, results, set(partials))
 
 
 def seed_band(counts: np.ndarray, rates: np.ndarray, points: int = 200) -> tuple:
@@ -474,7 +478,9 @@ def seed_band(counts: np.ndarray, rates: np.ndarray, points: int = 200) -> tuple
     return grid, np.stack(on_grid, axis=1)
 
 
-def _plot(args: Table1Args, results: dict) -> None:
+def _plot(args: Table1Args, results: dict, unfinished: set[str]) -> None:
+    """The figure: a panel per row, the finished cells' curves solid and the `unfinished`
+    ones (cells with an epoch logged but no result) dashed."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -486,7 +492,7 @@ def _plot(args: Table1Args, results: dict) -> None:
         for suffix, colour in (("", "tab:blue"), ("+demos", "tab:orange")):
             cell = row.name + suffix
             path = args.out / cell / RUN / logs.CSV_NAME
-            if cell not in results and partial_result(args.out / cell, args.episodes) is None:
+            if cell not in results and cell not in unfinished:
                 continue
             columns = logs.read_metrics(path)
             x, rates = seed_band(seed_curves(columns, "episodes"), seed_curves(columns, SUCCESS))
