@@ -3,7 +3,8 @@
 #   bash bench/gpu_robustness.sh clean       # the card's curl, 3 seeds, then its robustness rows
 #   bash bench/gpu_robustness.sh random      # the same trained with --randomize default
 #   bash bench/gpu_robustness.sh throughput  # Pallas (Triton) vs JAX frames under randomisation,
-#                                            # and env steps/s randomised against clean
+#                                            # and env steps/s randomised against clean (first
+#                                            # MJX physics and both renderers against the CPU)
 #   bash bench/gpu_robustness.sh ablate      # one-seed runs, each with some parts of `default`
 # A run's checkpoint (3 seeds x 2.5 GB of replay) cannot come back, so each training call also
 # scores its run: bench/robustness.py starts beside train.py, compiles every condition's program
@@ -78,6 +79,9 @@ case "${1:-}" in
     stamp "done"
     ;;
   throughput)
+    stamp "physics_check: MJX on this GPU against MuJoCo's CPU step, default and highest precision"
+    timeout 120 python3 bench/physics_check.py > /tmp/r/physics_check.log 2>&1
+    keep_log physics_check 6
     stamp "render_only: Pallas against the JAX caster, clean and under the distractor preset"
     timeout 200 python3 bench/render_only.py --num-envs 256 --backends jax pallas \
       --randomize distractor --steps 5 --repeats 3 --no-kernel-only > /tmp/r/render_only.log 2>&1
