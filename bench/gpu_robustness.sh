@@ -2,10 +2,10 @@
 # Issue 18 on one GPU, one device call per step (each under 10 minutes; docs/RANDOMIZE.md):
 #   bash bench/gpu_robustness.sh clean       # the card's curl, 3 seeds, then its robustness rows
 #   bash bench/gpu_robustness.sh random      # the same trained with --randomize default
-#   bash bench/gpu_robustness.sh throughput  # Pallas (Triton) vs JAX frames under randomisation,
-#                                            # and env steps/s randomised against clean (first
-#                                            # MJX physics and both renderers against the CPU)
 #   bash bench/gpu_robustness.sh ablate      # one-seed runs, each with some parts of `default`
+#   bash bench/gpu_robustness.sh check       # MJX physics against MuJoCo's CPU step; Pallas vs
+#                                            # JAX frames (and both vs the CPU), randomised too
+#   bash bench/gpu_robustness.sh throughput  # env steps/s randomised against clean
 # A run's checkpoint (3 seeds x 2.5 GB of replay) cannot come back, so each training call also
 # scores its run: bench/robustness.py starts beside train.py, compiles every condition's program
 # while it trains (once its config.json is written, after its init), and restores the checkpoint
@@ -78,23 +78,26 @@ case "${1:-}" in
     wait
     stamp "done"
     ;;
-  throughput)
+  check)
     stamp "physics_check: MJX on this GPU against MuJoCo's CPU step, default and highest precision"
-    timeout 120 python3 bench/physics_check.py > /tmp/r/physics_check.log 2>&1
+    timeout 150 python3 bench/physics_check.py > /tmp/r/physics_check.log 2>&1
     keep_log physics_check 6
-    stamp "render_only: Pallas against the JAX caster, clean and under the distractor preset"
-    timeout 200 python3 bench/render_only.py --num-envs 256 --backends jax pallas \
+    stamp "render_only: Pallas against the JAX caster (and both against the CPU), clean and randomised"
+    timeout 360 python3 bench/render_only.py --num-envs 256 --backends jax pallas \
       --randomize distractor --steps 5 --repeats 3 --no-kernel-only > /tmp/r/render_only.log 2>&1
     keep_log render_only 20
+    stamp "done"
+    ;;
+  throughput)
     stamp "env_throughput: --randomize default"
-    # 1,024 envs measured (docs/PERFORMANCE.md); the five columns of 8,192 fill the call alone.
-    timeout 380 python3 bench/env_throughput.py --num-envs "${ENVS:-8192}" --randomize default \
+    # 1,024 envs measured (docs/PERFORMANCE.md); the five columns of 8,192 fill a call.
+    timeout 540 python3 bench/env_throughput.py --num-envs "${ENVS:-8192}" --randomize default \
       > /tmp/r/env_throughput.log 2>&1
     keep_log env_throughput 20
     stamp "done"
     ;;
   *)
-    echo "usage: bash bench/gpu_robustness.sh clean|random|throughput|ablate" >&2
+    echo "usage: bash bench/gpu_robustness.sh clean|random|ablate|check|throughput" >&2
     exit 2
     ;;
 esac
