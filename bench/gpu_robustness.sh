@@ -2,7 +2,7 @@
 # Issue 18 on one GPU, one device call per step (each under 10 minutes; docs/RANDOMIZE.md):
 #   bash bench/gpu_robustness.sh clean       # the card's curl, 3 seeds, then its robustness rows
 #   bash bench/gpu_robustness.sh random      # the same trained with --randomize default
-#   bash bench/gpu_robustness.sh ablate      # one-seed runs, each with some parts of `default`
+#   bash bench/gpu_robustness.sh ablate      # one-seed runs, each with some of `default`
 #   bash bench/gpu_robustness.sh check       # MJX physics against MuJoCo's CPU step; Pallas vs
 #                                            # JAX frames (and both vs the CPU), randomised too
 #   bash bench/gpu_robustness.sh throughput  # env steps/s randomised against clean
@@ -60,19 +60,20 @@ case "${1:-}" in
     robustness_run random --randomize default
     ;;
   ablate)
-    # Which part slows learning under --randomize default: four one-seed runs at once (seed 0,
+    # Which part slows learning under --randomize default: five one-seed runs at once (seed 0,
     # whose clean curve is seed0 of `clean`), each curve into $OUT/ablate_<name>.csv.
-    stamp "ablate: 4 one-seed curl runs at once, parts of --randomize default"
+    stamp "ablate: 5 one-seed curl runs at once, parts of --randomize default"
     runs=(
       "camera --randomize-only camera"
       "colours --randomize-only ball robot floor"
       "light_image --randomize-only light image"
+      "all_half --randomize-scale 0.5"
       "all_demos --demos 256 --demo-mode separate"
     )
     for spec in "${runs[@]}"; do
       read -r name flags <<< "$spec"
       # shellcheck disable=SC2086  # flags: several words on purpose
-      XLA_PYTHON_CLIENT_MEM_FRACTION=0.2 train_run "ablate_$name" 520 "${CARD[@]}" \
+      XLA_PYTHON_CLIENT_MEM_FRACTION=0.17 train_run "ablate_$name" 520 "${CARD[@]}" \
         --episodes 3000 --randomize default $flags --eval-episodes 0 &
     done
     wait
