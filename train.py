@@ -16,10 +16,14 @@ bar, and dispatches the subcommands. The run's assembly is `mjx_reach.launch`'s,
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import signal
 import sys
+import threading
 import time
+from collections.abc import Iterator
 
 import jax
 import numpy as np
@@ -41,6 +45,44 @@ def train(args: cli.TrainArgs, given: frozenset[str] = frozenset()) -> None:
     # renderer's custom call) run one shard per device (`sharding.per_env_shard`).
     with jax.set_mesh(mesh):
         run(launch.open_run(args, given, mesh, fresh), args, mesh.size)
+
+
+class Stopped(Exception):
+    """A run stopped by a signal (`stop_on_signals`), its checkpoint saved; `signum` is the
+    signal's number."""
+
+    def __init__(self, message: str, signum: int):
+        super().__init__(message)
+        self.signum = signum
+
+
+@contextlib.contextmanager
+def stop_on_signals() -> Iterator[list[int]]:
+    """While inside, SIGINT (Ctrl-C) and SIGTERM (`timeout`, a job scheduler) ask the host loop
+    to stop once the epoch in flight is done and saved, instead of losing what it trained since
+    the last checkpoint; a second signal acts at once. Yields the list the signals go in.
+    Signal handlers live in the main thread only: elsewhere nothing is installed."""
+    received: list[int] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield received
+        return
+
+    def ask_to_stop(signum: int, _frame: object) -> None:
+        received.append(signum)
+        signal.signal(signum, previous[signum])  # the second one stops at once
+        print(
+            f"\n{signal.Signals(signum).name}: stopping after the epoch in flight, with a "
+            "checkpoint (send it again to stop at once)",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    previous = {s: signal.signal(s, ask_to_stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield received
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
 
 
 def run(ready: launch.Launch, args: cli.TrainArgs, devices: int) -> None:
@@ -94,8 +136,9 @@ def run(ready: launch.Launch, args: cli.TrainArgs, devices: int) -> None:
         tqdm(
             total=cfg.episodes, initial=min(finished, cfg.episodes), unit="ep", dynamic_ncols=True
         ) as bar,
+        stop_on_signals() as signals,
     ):
-        while finished < cfg.episodes:
+        while finished < cfg.episodes and not signals:
             tick, compiled_before = time.perf_counter(), compilation.compile_stats()
             state, per_seed = ready.epoch(state)
             per_seed = {k: np.asarray(v) for k, v in jax.device_get(per_seed).items()}
@@ -136,19 +179,28 @@ def run(ready: launch.Launch, args: cli.TrainArgs, devices: int) -> None:
                 sps=f"{metrics['perf/env_steps_per_s']:,.0f}",
                 refresh=not last,
             )
-            if last or (args.checkpoint_every and epoch % args.checkpoint_every == 0):
+            if last or signals or (args.checkpoint_every and epoch % args.checkpoint_every == 0):
                 saver.save(epoch, state, config_json)
         bar.close()  # drawn at 100% before the evaluation runs
+        stopped = signals[0] if signals and not last else None
 
         # The saved policy's own figure: greedy, on episodes no run trained on.
         greedy, eval_s, eval_compile_s = {}, 0.0, 0.0
-        if eval_program is not None:
+        if eval_program is not None and stopped is None:
             tick = time.perf_counter()  # with what is left of its compile, if any
             program, eval_compile_s = eval_program.result()  # raises what the compile raised
             greedy = ready.evaluate(state.agent, program)
             eval_s = time.perf_counter() - tick
             logger.log(int(metrics["env_steps"]), logs.seed_summary(greedy))
 
+    if stopped is not None:  # raised once the saver has closed, so the checkpoint is whole
+        seeds = " (the slowest seed)" if cfg.seeds > 1 else ""
+        raise Stopped(
+            f"stopped by {signal.Signals(stopped).name} after epoch {epoch}, {finished} "
+            f"episodes{seeds} of {cfg.episodes}: its checkpoint is in {ckpt_dir}; go on with "
+            f"python train.py --resume --logdir {logdir}",
+            stopped,
+        )
     plot = logs.plot_success(
         logdir / "metrics.csv",
         logdir / "success.png",
@@ -201,6 +253,9 @@ def main(argv: list[str]) -> int:
             description = f"{cli.TrainArgs.__doc__}\n\n{SUBCOMMANDS}"
             args = tyro.cli(cli.TrainArgs, args=argv, prog="train.py", description=description)
             train(args, cli.given_flags(argv))
+    except Stopped as e:
+        print(str(e), file=sys.stderr)
+        return 128 + e.signum  # the shell's status of a command its signal ended
     except (ValueError, FileExistsError, FloatingPointError, checkpoint.CheckpointError) as e:
         if os.environ.get(DEBUG_VARIABLE):
             raise

@@ -125,7 +125,9 @@ def in_background(compile_fn: Callable[[], Any]) -> Future[tuple[Any, float]]:
 
     XLA compiles without holding the GIL, so the caller's jitted calls go on meanwhile; JAX's
     config contexts (`jax.set_mesh`) are per thread, so `compile_fn` enters those it needs. The
-    thread is a daemon: a run stopped meanwhile does not wait for a compile it will not use.
+    thread is not a daemon: a process that ends while it compiles (a run stopped or failed
+    meanwhile) waits for it, as a daemon thread still inside XLA when Python finalises aborts
+    the process ("FATAL: exception not rethrown", status 134).
     """
     compile_stats()  # listening before the thread compiles, so its events are seen as its own
     future: Future[tuple[Any, float]] = Future()
@@ -138,5 +140,5 @@ def in_background(compile_fn: Callable[[], Any]) -> Future[tuple[Any, float]]:
         except BaseException as error:  # handed to whoever waits on the future
             future.set_exception(error)
 
-    threading.Thread(target=work, name="background-compile", daemon=True).start()
+    threading.Thread(target=work, name="background-compile").start()
     return future

@@ -168,6 +168,43 @@ def test_killed_run_resumes_to_the_uninterrupted_state(capsys, tiny_run, tmp_pat
     chex.assert_trees_all_equal(_raw(_final_state(logdir)), _raw(_final_state(tiny_run)))
 
 
+def test_a_terminated_run_saves_its_epoch_and_resumes_to_the_uninterrupted_state(
+    capsys, tiny_run, tmp_path
+):
+    # As `timeout` or a job scheduler ends a run: SIGTERM once an epoch has been logged. With no
+    # periodic checkpoints, the only save is the one the signal asks for. The greedy evaluation's
+    # program is then compiling on its thread: the process must wait for it, not abort (134).
+    logdir = tmp_path / "terminated"
+    metrics = logdir / "metrics.csv"
+    proc = subprocess.Popen(
+        [sys.executable, str(ROOT / "train.py"), *TINY, "--checkpoint-every", "0",
+         "--eval-episodes", "2", "--logdir", str(logdir)],
+        cwd=ROOT,
+        env=_env(),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )  # fmt: skip
+    try:
+        while proc.poll() is None and (
+            not metrics.exists() or len(metrics.read_text().splitlines()) < 2
+        ):
+            time.sleep(0.01)
+        proc.send_signal(signal.SIGTERM)
+        err = proc.communicate(timeout=900)[1]
+    finally:
+        proc.kill()
+    saved = _steps(logdir)
+
+    assert proc.returncode == 128 + signal.SIGTERM, err
+    assert "Traceback" not in err, err
+    assert "stopped by SIGTERM" in err and f"--resume --logdir {logdir}" in err, err
+    assert len(saved) == 1 and saved[0] < _steps(tiny_run)[-1], saved  # mid-run, one save
+    code, _, err = cli(capsys, "--resume", "--logdir", logdir, "--eval-episodes", "0")
+    assert code == 0, err
+    chex.assert_trees_all_equal(_raw(_final_state(logdir)), _raw(_final_state(tiny_run)))
+
+
 def test_resuming_a_finished_run_says_so(capsys, tiny_run, tmp_path):
     run, _ = _copy(tiny_run, tmp_path / "run")
     code, out, err = cli(capsys, "--resume", "--logdir", run)
