@@ -128,6 +128,7 @@ def run(ready: launch.Launch, args: cli.TrainArgs, devices: int) -> None:
 
     finished = int(state.stats.finished.min())  # the run ends when its slowest seed does
     eval_program = None  # the greedy evaluation's, compiled beside training (a future)
+    last = False
     with (
         checkpoint.CheckpointSaver(ckpt_dir, max_to_keep=args.keep_checkpoints) as saver,
         logs.MetricsLogger(
