@@ -13,8 +13,8 @@ EPISODES=${EPISODES:-2000}
 IMAGE=(--pipeline image --num-envs 64 --demos 256 --demo-mode separate --episodes "$EPISODES"
   --eval-episodes 0)
 export XLA_PYTHON_CLIENT_MEM_FRACTION=0.2
-train_run image_g4 520 "${IMAGE[@]}" --updates-per-step 4 &
-train_run image_g8 520 "${IMAGE[@]}" --updates-per-step 8 &
-train_run image_g16_bc10 520 "${IMAGE[@]}" --bc-weight 10 &
-train_run image_g8_bc10 520 "${IMAGE[@]}" --updates-per-step 8 --bc-weight 10 &
+train_run image_g4 480 "${IMAGE[@]}" --updates-per-step 4 &
+train_run image_g8 480 "${IMAGE[@]}" --updates-per-step 8 &
+train_run image_g16_bc10 480 "${IMAGE[@]}" --bc-weight 10 &
+train_run image_g8_bc10 480 "${IMAGE[@]}" --updates-per-step 8 --bc-weight 10 &
 wait

@@ -73,7 +73,7 @@ case "${1:-}" in
     for spec in "${runs[@]}"; do
       read -r name flags <<< "$spec"
       # shellcheck disable=SC2086  # flags: several words on purpose
-      XLA_PYTHON_CLIENT_MEM_FRACTION=0.17 train_run "ablate_$name" 500 "${CARD[@]}" \
+      XLA_PYTHON_CLIENT_MEM_FRACTION=0.17 train_run "ablate_$name" 480 "${CARD[@]}" \
         --episodes 3000 --randomize default $flags --eval-episodes 0 &
     done
     wait

@@ -20,6 +20,8 @@ keep_log() {  # name [lines]: /tmp/r/NAME.log's last lines, without progress-bar
     >> "$OUT/logs.txt"
 }
 
+# train.py stops at its limit's SIGTERM after the epoch in flight and saves it: leave that room
+# (an epoch and a checkpoint) between a limit and the device call's 600 s.
 train_run() {  # name, time limit (s), train.py flags: its CSV and log tail in $OUT
   local name=$1 limit=$2
   shift 2
