@@ -119,7 +119,7 @@ def main() -> None:
         "C": ("state", sac_config),
     }
     t = {}
-    for name in sorted(args.epochs, key="DABC".index):
+    for name in sorted(set(args.epochs), key="DABC".index):
         start = time.perf_counter()
         t[name] = time_epoch(trainer(*builds[name]), args.repeats)
         spent = time.perf_counter() - start

@@ -111,7 +111,9 @@ def check_pallas(m, size, template, pallas, look=None, host_check=None) -> list[
     slacks = {a: np.asarray(render_pallas.depth_slack(caster, template, a)) for a in ANGLES}
     got = {name: jax.device_get(jax.jit(pr)(template, look)) for name, pr in pallas.items()}
     lines = [compare(name, frames, ref, slacks) for name, frames in got.items()]
-    if not (jax.default_backend() != "cpu" if host_check is None else host_check):
+    if host_check is None:
+        host_check = jax.default_backend() != "cpu"
+    if not host_check:
         return lines
     cpu = jax.devices("cpu")[0]
     with jax.default_device(cpu):

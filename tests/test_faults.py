@@ -92,6 +92,27 @@ def _env() -> dict[str, str]:
     return {k: v for k, v in os.environ.items() if k != train.DEBUG_VARIABLE}
 
 
+def _interrupt(logdir: Path, started, signum: int, *flags: str) -> tuple[int, str]:
+    """A tiny train.py run into `logdir` in a process of its own, sent `signum` once
+    `started()` holds: its exit code and stderr (a file, so a full pipe cannot stall it)."""
+    err_path = logdir.parent / f"{logdir.name}.err"
+    with open(err_path, "w") as err:
+        proc = subprocess.Popen(
+            [sys.executable, str(ROOT / "train.py"), *TINY, *flags, "--logdir", str(logdir)],
+            cwd=ROOT,
+            env=_env(),
+            stdout=subprocess.DEVNULL,
+            stderr=err,
+        )
+        try:
+            while not started() and proc.poll() is None:
+                time.sleep(0.01)
+            proc.send_signal(signum)
+        finally:
+            proc.wait(timeout=900)
+    return proc.returncode, err_path.read_text()
+
+
 def _train_py(*argv: str | Path) -> subprocess.CompletedProcess:
     command = [sys.executable, str(ROOT / "train.py"), *map(str, argv)]
     return subprocess.run(
@@ -146,20 +167,9 @@ def _raw(tree):
 def test_killed_run_resumes_to_the_uninterrupted_state(capsys, tiny_run, tmp_path):
     logdir = tmp_path / "killed"
     first = checkpoint.checkpoint_dir(logdir) / "1"
-    proc = subprocess.Popen(
-        [sys.executable, str(ROOT / "train.py"), *TINY, "--logdir", str(logdir)],
-        cwd=ROOT,
-        env=_env(),
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    try:
-        while not first.is_dir() and proc.poll() is None:
-            time.sleep(0.01)
-        proc.send_signal(signal.SIGKILL)  # at once after the first checkpoint
-    finally:
-        proc.wait(timeout=900)
-    assert first.is_dir() and proc.returncode == -signal.SIGKILL, "not killed mid-run"
+    # At once after the first checkpoint.
+    returncode, _ = _interrupt(logdir, first.is_dir, signal.SIGKILL)
+    assert first.is_dir() and returncode == -signal.SIGKILL, "not killed mid-run"
 
     # In this process (the kill was the other's); --eval-episodes is not the run's but the call's.
     code, _, err = cli(capsys, "--resume", "--logdir", logdir, "--eval-episodes", "0")
@@ -176,27 +186,13 @@ def test_a_terminated_run_saves_its_epoch_and_resumes_to_the_uninterrupted_state
     # program is then compiling on its thread: the process must wait for it, not abort (134).
     logdir = tmp_path / "terminated"
     metrics = logdir / "metrics.csv"
-    proc = subprocess.Popen(
-        [sys.executable, str(ROOT / "train.py"), *TINY, "--checkpoint-every", "0",
-         "--eval-episodes", "2", "--logdir", str(logdir)],
-        cwd=ROOT,
-        env=_env(),
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        text=True,
-    )  # fmt: skip
-    try:
-        while proc.poll() is None and (
-            not metrics.exists() or len(metrics.read_text().splitlines()) < 2
-        ):
-            time.sleep(0.01)
-        proc.send_signal(signal.SIGTERM)
-        err = proc.communicate(timeout=900)[1]
-    finally:
-        proc.kill()
+    logged = lambda: metrics.exists() and len(metrics.read_text().splitlines()) >= 2  # noqa: E731
+    returncode, err = _interrupt(
+        logdir, logged, signal.SIGTERM, "--checkpoint-every", "0", "--eval-episodes", "2"
+    )
     saved = _steps(logdir)
 
-    assert proc.returncode == 128 + signal.SIGTERM, err
+    assert returncode == 128 + signal.SIGTERM, err
     assert "Traceback" not in err, err
     assert "stopped by SIGTERM" in err and f"--resume --logdir {logdir}" in err, err
     assert len(saved) == 1 and saved[0] < _steps(tiny_run)[-1], saved  # mid-run, one save
