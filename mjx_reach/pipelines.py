@@ -62,6 +62,10 @@ class Pipeline:
     """Demos in their own buffer are cloned by default (`runs.sac_config`: `--bc-weight 10`):
     on where cloning was measured to lift the pipeline (docs/RESULTS.md: `state`, the detector
     pipelines); off for the frame pipelines, not measured there."""
+    gpu_updates_per_step: int | None = None
+    """Updates per env step of the GPU recipe (`runs.sac_config`) where its 16 over-fits; None:
+    the preset's. `image` takes 4: with demos, one seed on an H100 reached 89.6% at 2,000
+    episodes at 4, 77.4% at 8 and 27-39% (3 seeds) at 16 (docs/RESULTS.md)."""
     shift: int = 0
     """DrQ's random shift (Kostrikov, Yarats, Fergus 2020): every replay batch's frames (obs
     and next obs, each its own offset) are edge-padded by `shift` px and cropped back to their
@@ -104,6 +108,7 @@ IMAGE = Pipeline(
     render=True,
     make_encoder=make_image_encoder,
     share_encoder=True,
+    gpu_updates_per_step=4,
 )
 
 PIPELINES: dict[str, Pipeline] = {
@@ -115,7 +120,8 @@ PIPELINES: dict[str, Pipeline] = {
         clone_demos=True,
     ),
     "image": IMAGE,
-    "image-aug": dataclasses.replace(IMAGE, name="image-aug", shift=4),  # DrQ's +-4 px
+    # DrQ's +-4 px; the shift lets it learn at the preset's 16 updates per env step (99.7%).
+    "image-aug": dataclasses.replace(IMAGE, name="image-aug", shift=4, gpu_updates_per_step=None),
     "curl": Pipeline(
         name="curl",
         obs_keys=("joints", "pixels"),

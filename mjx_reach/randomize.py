@@ -337,7 +337,7 @@ class Randomizer:
             sin = jnp.sqrt(jnp.maximum(1.0 - cos * cos, 0.0))
             phi = 2.0 * math.pi * phi
             weights = jnp.stack([cos, sin * jnp.cos(phi), sin * jnp.sin(phi)])
-            look["light_dir"] = weights @ jnp.asarray(self._light_frame)
+            look["light_dir"] = jnp.matmul(weights, self._light_frame, precision=render.EXACT)
         for name, base in (("diffuse", sc.diffuse), ("ambient", sc.ambient)):
             half_width = getattr(cfg, f"light_{name}")
             if half_width > 0:
@@ -387,9 +387,11 @@ class Randomizer:
         xmat, xpos = data.cam_xmat[cids], data.cam_xpos[cids]  # (C, 3, 3), (C, 3)
         return data.replace(
             cam_xpos=data.cam_xpos.at[cids].set(
-                xpos + jnp.einsum("cij,cj->ci", xmat, draws.camera_offset)
+                xpos + jnp.einsum("cij,cj->ci", xmat, draws.camera_offset, precision=render.EXACT)
             ),
-            cam_xmat=data.cam_xmat.at[cids].set(xmat @ draws.camera_turn),
+            cam_xmat=data.cam_xmat.at[cids].set(
+                jnp.matmul(xmat, draws.camera_turn, precision=render.EXACT)
+            ),
         )
 
     def develop(self, rgb: jax.Array, draws: Draws, step: jax.Array) -> jax.Array:

@@ -75,6 +75,10 @@ BACKGROUND = (0.62, 0.70, 0.80)
 VISIBLE_GROUPS = (0, 1, 2)
 DEFAULT_CAMERAS = ("front", "wrist")
 LAM_BITS = 8  # precision of the Lambert term in the packed hit key
+EXACT = jax.lax.Precision.HIGHEST
+"""Precision of every product of poses: at XLA's default an H100 multiplies in TF32 (10 mantissa
+bits), which moved 24% of the JAX caster's depths by more than 1e-4 relative (up to 7%) from the
+same caster on the CPU (docs/PERFORMANCE.md). These products are per env, not per pixel: free."""
 _DEFAULT_RGBA = (0.5, 0.5, 0.5, 1.0)
 
 
@@ -260,12 +264,12 @@ def geom_coefs(
 
     # Geom frame: d_local = M @ d_cam with M = R_g^T R_c; o = camera origin; l = light.
     rel = p_c[:, None, :] - p_g[None, :, :]  # (C, G, 3) geom -> camera, world frame
-    m = jnp.einsum("gki,ckj->cgij", r_g, r_c)  # (C, G, 3, 3)
-    o = jnp.einsum("gki,cgk->cgi", r_g, rel)  # (C, G, 3)
-    l_g = jnp.einsum("gki,k->gi", r_g, light)  # (G, 3)
+    m = jnp.einsum("gki,ckj->cgij", r_g, r_c, precision=EXACT)  # (C, G, 3, 3)
+    o = jnp.einsum("gki,cgk->cgi", r_g, rel, precision=EXACT)  # (C, G, 3)
+    l_g = jnp.einsum("gki,k->gi", r_g, light, precision=EXACT)  # (G, 3)
     # Camera frame (spheres): centre and light.
-    c_c = -jnp.einsum("cki,cgk->cgi", r_c, rel)  # (C, G, 3)
-    l_c = jnp.einsum("cki,k->ci", r_c, light)  # (C, 3)
+    c_c = -jnp.einsum("cki,cgk->cgi", r_c, rel, precision=EXACT)  # (C, G, 3)
+    l_c = jnp.einsum("cki,k->ci", r_c, light, precision=EXACT)  # (C, 3)
     ones = jnp.ones(m.shape[:1], jnp.float32)
 
     cols: list[jax.Array] = []

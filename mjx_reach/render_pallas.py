@@ -53,7 +53,7 @@ from jax.experimental.pallas import triton as pltriton
 from mujoco import mjx
 
 from mjx_reach import render, render_hits
-from mjx_reach.render import DEFAULT_CAMERAS, LAM_BITS, Frames, Scene
+from mjx_reach.render import DEFAULT_CAMERAS, EXACT, LAM_BITS, Frames, Scene
 from mjx_reach.render_hits import BOX, CAPSULE, CYLINDER, ELLIPSOID, PLANE, SPHERE
 
 # (rows, cols) per program, powers of two (Triton block shapes), and warps per program: the best
@@ -89,7 +89,7 @@ def depth_slack(
             turn = np.eye(3, dtype=np.float32)
             turn[i, i] = turn[j, j] = math.cos(a)
             turn[i, j], turn[j, i] = -math.sin(a), math.sin(a)
-            turned = data.replace(cam_xmat=data.cam_xmat @ turn)
+            turned = data.replace(cam_xmat=jnp.matmul(data.cam_xmat, turn, precision=EXACT))
             slack = jnp.maximum(slack, jnp.abs(render_fn(turned).depth - depth))
     return slack
 
@@ -210,9 +210,11 @@ class PallasRenderer:
         r_c, p_c = data.cam_xmat[cids], data.cam_xpos[cids]  # (C, 3, 3), (C, 3)
         gid = jnp.asarray(self._ball_geom)
         centre = data.geom_xpos[gid] + jnp.einsum(
-            "bij,bj->bi", data.geom_xmat[gid], jnp.asarray(self._ball_off)
+            "bij,bj->bi", data.geom_xmat[gid], jnp.asarray(self._ball_off), precision=EXACT
         )  # (NB, 3) world
-        c = jnp.einsum("cki,cbk->cbi", r_c, centre[None] - p_c[:, None])  # (C, NB, 3) camera
+        c = jnp.einsum(
+            "cki,cbk->cbi", r_c, centre[None] - p_c[:, None], precision=EXACT
+        )  # (C, NB, 3) camera
         radius = jnp.asarray(self._ball_r) * (1.0 + 1e-4) + 1e-6
         x, y, d = c[..., 0], c[..., 1], -c[..., 2]  # d: depth along the view axis
         front = d > 1.01 * radius + 1e-4  # well in front of the camera plane

@@ -44,7 +44,7 @@ GPU_UPDATES_PER_STEP = {"continuous": 64, "sparse": 32}
 (`state`, `boxes`, `boxes-offset`, `pixel`) with the default preset on a GPU: the recipes of
 docs/RESULTS.md (state 99.9% and pixel 98.7% at 3,000 episodes with 64; sparse state with 32).
 The CPU preset keeps its 4 (64 would be 16 times the gradient steps of `python train.py`), and
-the frame pipelines the preset's 16."""
+the frame pipelines the preset's 16 or their `Pipeline.gpu_updates_per_step` (`image`: 4)."""
 GPU_SPARSE_CLONING_UPDATES_PER_STEP = 16
 """The same with a sparse reward and cloned demos: at 32 the critic overestimates late (mean Q
 past 1.0, the most a sparse return can be) and the run falls from 99.8% to 66.7% by 3,000
@@ -101,7 +101,8 @@ def sac_config(
     - `bc_weight` > 0: `target_entropy` -18 (cloning holds the entropy under SAC's usual -6, and
       against that target alpha climbs until the run collapses);
     - a pipeline that stores frames: `buffer_size` at most 1e5 (a 64x64 two-camera frame is
-      24.6 kB: 2.5 GB);
+      24.6 kB: 2.5 GB), and with the GPU's preset its `Pipeline.gpu_updates_per_step` if set
+      (`image`: 4);
     - the GPU's preset (`gpu`, or `default` on a GPU), a pipeline that stores no frames:
       `updates_per_step` of `GPU_UPDATES_PER_STEP`, or `GPU_SPARSE_CLONING_UPDATES_PER_STEP`
       with a sparse reward and cloned demos.
@@ -126,6 +127,8 @@ def sac_config(
     if frames:
         # The detector pipelines render too, but store 8 to 16 floats a step: the preset's.
         defaults["buffer_size"] = min(base.buffer_size, PIXEL_BUFFER_SIZE)
+        if _gpu_recipe(preset) and get_pipeline(pipeline).gpu_updates_per_step:
+            defaults["updates_per_step"] = get_pipeline(pipeline).gpu_updates_per_step
     elif _gpu_recipe(preset):
         cloning = reward == "sparse" and given.get("bc_weight", defaults.get("bc_weight"))
         defaults["updates_per_step"] = (

@@ -77,8 +77,13 @@ def test_pipeline_recipes_are_the_defaults_unless_given(monkeypatch, backend):
         for reward in ("continuous", "sparse"):
             expected = runs.GPU_UPDATES_PER_STEP[reward] if gpu else preset
             assert runs.sac_config(pipeline, reward).updates_per_step == expected
-    for pipeline in ("image", "image-aug", "curl"):
+    for pipeline in ("image-aug", "curl"):
         assert runs.sac_config(pipeline, "continuous").updates_per_step == preset
+    # The raw-image network over-fits at the preset's 16 (`Pipeline.gpu_updates_per_step`).
+    image = runs.sac_config("image", "continuous", separate_demos=True).updates_per_step
+    assert image == (4 if gpu else preset)
+    paper = runs.sac_config("image", "continuous", "paper").updates_per_step
+    assert paper == sac.SACConfig.paper().updates_per_step
     assert runs.sac_config("state", "continuous", "paper") == sac.SACConfig.paper()
     assert runs.sac_config("state", "continuous", updates_per_step=8).updates_per_step == 8
 
