@@ -2,6 +2,7 @@
 # Issue 18 on one GPU, one device call per step (each under 10 minutes; docs/RANDOMIZE.md):
 #   bash bench/gpu_robustness.sh clean       # the card's curl, 3 seeds, then its robustness rows
 #   bash bench/gpu_robustness.sh random      # the same trained with --randomize default
+#   bash bench/gpu_robustness.sh random-asym # the same with a critic of the true state
 #   bash bench/gpu_robustness.sh ablate      # one-seed runs, each with some of `default`
 #   bash bench/gpu_robustness.sh check       # MJX physics against MuJoCo's CPU step; Pallas vs
 #                                            # JAX frames (and both vs the CPU), randomised too
@@ -43,7 +44,8 @@ robustness_run() {  # name, more train.py flags
     echo "$status" > "$run/train.exit"
     stamp "$name: train.py exited with status $status"
   ) &
-  XLA_PYTHON_CLIENT_MEM_FRACTION=0.35 timeout 555 python3 bench/robustness.py "$run" \
+  # Its column's name: LABEL if set, else the ranges it was trained with (bench/robustness.py).
+  XLA_PYTHON_CLIENT_MEM_FRACTION=0.35 timeout 555 python3 bench/robustness.py "${LABEL:+$LABEL=}$run" \
     --wait 520 --episodes "$EPISODES" --compile-threads 6 --out "$OUT/robustness_$name.jsonl" \
     --markdown "$OUT/robustness_$name.md" > "/tmp/r/${name}_eval.log" 2>&1
   stamp "$name: bench/robustness.py exited with status $?"
@@ -58,6 +60,10 @@ case "${1:-}" in
     ;;
   random)
     robustness_run random --randomize default
+    ;;
+  random-asym)
+    LABEL=default-trained-asymmetric robustness_run random_asym --randomize default \
+      --asymmetric-critic
     ;;
   ablate)
     # Which part slows learning under --randomize default: five one-seed runs at once (seed 0,
@@ -98,7 +104,7 @@ case "${1:-}" in
     stamp "done"
     ;;
   *)
-    echo "usage: bash bench/gpu_robustness.sh clean|random|ablate|check|throughput" >&2
+    echo "usage: bash bench/gpu_robustness.sh clean|random|random-asym|ablate|check|throughput" >&2
     exit 2
     ;;
 esac

@@ -12,7 +12,9 @@ Per gradient step, on a replay batch whose frames are uint8 `(B, 2, H, W, 3)` (f
 `f_theta` is the critic's own conv encoder (params `critic_params["encoder"]["pixel_encoder"]`), so
 the encoder learns from the critic loss and the contrastive loss; the actor reads a stop-gradient
 copy of it (`SACConfig.share_encoder`), refreshed after every CURL step. As in the CURL code, the
-contrastive loss has its own optimizer step after the SAC step, over the encoder and W.
+contrastive loss has its own optimizer step after the SAC step, over the encoder and W. Where the
+critic reads the true state instead (`TrainConfig.asymmetric_critic`), `f_theta` is the actor's
+encoder, trained by the actor loss and the contrastive loss.
 
 Differences from the CURL code, on purpose: the momentum key encoder `f_xi` is kept here
 (`CurlState.key_params`) apart from the target critic's encoder, which follows SAC's Polyak
@@ -269,11 +271,12 @@ class CurlState:
     """What CURL learns besides SAC: the momentum key encoder, W and their optimizer.
 
     The query encoder is not here: it is the critic's (`critic_params["encoder"]
-    ["pixel_encoder"]` of the `SACState`), so one copy of it is trained by both losses.
+    ["pixel_encoder"]` of the `SACState`), or the actor's with a critic of the true state, so
+    one copy of it is trained by both losses.
     """
 
     key_params: Any
-    """Momentum (key) encoder params, same tree as the critic's pixel encoder."""
+    """Momentum (key) encoder params, same tree as the query encoder."""
     w: jax.Array
     """(latent_dim, latent_dim) bilinear similarity."""
     opt_state: optax.OptState
@@ -287,19 +290,27 @@ def make_optimizer(cfg: CurlConfig) -> optax.GradientTransformation:
     return optax.adam(cfg.lr)
 
 
+def _query_owner(agent: sac.SACState) -> str:
+    """The params that hold the query encoder: the critic's, or the actor's where the critic
+    reads the true state (`TrainConfig.asymmetric_critic`) and has no pixel encoder."""
+    if networks.PIXEL_ENCODER in agent.critic_params.get("encoder", {}):
+        return "critic_params"
+    return "actor_params"
+
+
 def query_params(agent: sac.SACState) -> Any:
-    """The critic's pixel encoder params (the query encoder)."""
-    encoder = agent.critic_params.get("encoder", {})
+    """The pixel encoder params CURL trains (the query encoder): the critic's, else the actor's."""
+    encoder = getattr(agent, _query_owner(agent)).get("encoder", {})
     if networks.PIXEL_ENCODER not in encoder:
         raise ValueError(
-            "CURL needs a critic encoder with a pixel part under "
+            "CURL needs a critic or actor encoder with a pixel part under "
             f"params['encoder'][{networks.PIXEL_ENCODER!r}] (networks.PixelStateEncoder)"
         )
     return encoder[networks.PIXEL_ENCODER]
 
 
 def init(key: jax.Array, agent: sac.SACState, cfg: CurlConfig = CurlConfig()) -> CurlState:
-    """Key encoder = a copy of the critic's pixel encoder; W ~ U[0, 1) as in the CURL code."""
+    """Key encoder = a copy of the query encoder; W ~ U[0, 1) as in the CURL code."""
     encoder = query_params(agent)
     w = jax.random.uniform(key, (cfg.latent_dim, cfg.latent_dim), jnp.float32)
     return CurlState(
@@ -312,11 +323,13 @@ def init(key: jax.Array, agent: sac.SACState, cfg: CurlConfig = CurlConfig()) ->
 
 
 def _with_query_params(agent: sac.SACState, encoder: Any) -> sac.SACState:
-    """`agent` with a new critic pixel encoder, copied into the actor when it shares it."""
-    critic_encoder = {**agent.critic_params["encoder"], networks.PIXEL_ENCODER: encoder}
-    agent = agent.replace(critic_params={**agent.critic_params, "encoder": critic_encoder})
-    if agent.config.share_encoder:
-        agent = agent.replace(actor_params={**agent.actor_params, "encoder": critic_encoder})
+    """`agent` with a new query encoder, copied into the actor when it shares the critic's."""
+    owner = _query_owner(agent)
+    params = getattr(agent, owner)
+    new_encoder = {**params["encoder"], networks.PIXEL_ENCODER: encoder}
+    agent = agent.replace(**{owner: {**params, "encoder": new_encoder}})
+    if owner == "critic_params" and agent.config.share_encoder:
+        agent = agent.replace(actor_params={**agent.actor_params, "encoder": new_encoder})
     return agent
 
 
@@ -352,7 +365,7 @@ def contrastive_step(
     key_obs: jax.Array,
     mask: jax.Array | None = None,
 ) -> tuple[sac.SACState, CurlState, Metrics]:
-    """One Adam step of InfoNCE over (critic encoder, W), then the key encoder's EMA step."""
+    """One Adam step of InfoNCE over (query encoder, W), then the key encoder's EMA step."""
     tx = make_optimizer(state.config)
     params = {"encoder": query_params(agent), "w": state.w}
     grads, metrics = jax.grad(contrastive_loss, has_aux=True)(

@@ -181,9 +181,14 @@ def make_optimizers(
 
 
 def make_networks(
-    action_size: int, cfg: SACConfig, encoder: nn.Module | None = None
+    action_size: int,
+    cfg: SACConfig,
+    encoder: nn.Module | None = None,
+    critic_encoder: nn.Module | None = None,
 ) -> tuple[networks.Actor, networks.DoubleCritic]:
-    """Actor and twin critic; `encoder` (obs dict -> (B, F)) is cloned into each, None: state."""
+    """Actor and twin critic; `encoder` (obs dict -> (B, F)) is cloned into each, None: state;
+    `critic_encoder`, if given, is the critic's instead (an asymmetric actor-critic)."""
+    critic_encoder = encoder if critic_encoder is None else critic_encoder
     actor = networks.Actor(
         action_size=action_size,
         hidden_sizes=cfg.actor_hidden,
@@ -196,7 +201,7 @@ def make_networks(
     critic = networks.DoubleCritic(
         hidden_sizes=cfg.critic_hidden,
         num_qs=cfg.num_qs,
-        encoder=None if encoder is None else encoder.clone(),
+        encoder=None if critic_encoder is None else critic_encoder.clone(),
         use_layer_norm=cfg.critic_layer_norm,
     )
     return actor, critic
@@ -208,6 +213,7 @@ def init(
     action_size: int,
     cfg: SACConfig = SACConfig(),
     encoder: nn.Module | None = None,
+    critic_encoder: nn.Module | None = None,
 ) -> SACState:
     """Fresh SAC state.
 
@@ -217,8 +223,9 @@ def init(
         action_size: |A|; actions live in [-1, 1].
         cfg: hyperparameters.
         encoder: obs dict -> (B, F) features; None: `ConcatEncoder` of `joints` and `target`.
+        critic_encoder: the critic's, if not `encoder` (the true state's, for pixels' actor).
     """
-    actor, critic = make_networks(action_size, cfg, encoder)
+    actor, critic = make_networks(action_size, cfg, encoder, critic_encoder)
     actor_key, critic_key = jax.random.split(key)
     batch = jax.tree.leaves(obs_example)[0].shape[0]
     action = jnp.zeros((batch, action_size), jnp.float32)

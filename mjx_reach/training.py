@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from mjx_reach import curl, expert, replay, sac
+from mjx_reach import curl, expert, networks, replay, sac
 from mjx_reach.detector.model import Detector
 from mjx_reach.detector.saved import TRAIN_HINT
 from mjx_reach.detector_obs import DetectorObsEnv
@@ -78,6 +78,12 @@ class TrainConfig:
     """The detector pipelines read the true boxes (the front camera's segmentation, what the
     detector is trained to find) instead of a detector's: a diagnostic, privileged like `state`,
     that needs no `detector` (`detector_obs.DetectorObsEnv`)."""
+    asymmetric_critic: bool = False
+    """The critic reads the true state (`networks.STATE_KEYS`: joint angles, tip and ball
+    positions) instead of the frames, and the actor trains its own pixel encoder through its loss
+    (and CURL's): the asymmetric actor-critic of Pinto et al. 2018, for randomised frames.
+    Training needs the simulator's state; the policy (`export`) still reads frames and joints
+    alone. For the pipelines that learn from frames (image, image-aug, curl)."""
 
     def __post_init__(self) -> None:
         get_pipeline(self.pipeline)
@@ -93,6 +99,12 @@ class TrainConfig:
         if not 0.0 < self.demo_fraction < 1.0:
             raise ValueError(
                 f"{_named('demo_fraction')} must be in (0, 1), got {self.demo_fraction}"
+            )
+        if self.asymmetric_critic and not get_pipeline(self.pipeline).share_encoder:
+            raise ValueError(
+                f"{_named('asymmetric_critic')} gives the critic the true state in place of the "
+                f"frames: it needs a pipeline that learns from frames (image, image-aug, curl), "
+                f"not {self.pipeline}"
             )
         mode = get_pipeline(self.pipeline).detector_mode
         if self.true_boxes and not mode:
@@ -246,6 +258,15 @@ class Trainer:
     def pipeline(self) -> Pipeline:
         return get_pipeline(self.config.pipeline)
 
+    @property
+    def obs_keys(self) -> tuple[str, ...]:
+        """The observation entries the agent reads and the replay buffer stores: the pipeline's,
+        and with `TrainConfig.asymmetric_critic` the true state its critic reads."""
+        keys = self.pipeline.obs_keys
+        if self.config.asymmetric_critic:
+            keys += tuple(k for k in networks.STATE_KEYS if k not in keys)
+        return keys
+
     def make_env(self, render: bool | None = None) -> ReachEnv:
         """The env; `render`: whether it draws its frames, default when the pipeline reads them
         (not with the true boxes, which come from a segmentation of their own)."""
@@ -289,17 +310,23 @@ class Trainer:
             env_state = reset_by_step(vec, env_key)
         else:
             env_state = vec.reset(env_key)
-        obs = _select(env_state.obs, pipe.obs_keys)
+        obs = _select(env_state.obs, self.obs_keys)
         if pipe.contrastive:
             encoder = curl.make_encoder(self.curl_config)
         else:
             encoder = pipe.make_encoder()
+        # The actor reads the critic's encoder, untrained by its own loss (DrQ/CURL), unless
+        # the critic reads the state: then the actor's encoder is its own, trained by its loss.
+        share, critic_encoder = pipe.share_encoder, None
+        if cfg.asymmetric_critic:
+            share, critic_encoder = False, networks.ConcatEncoder(keys=networks.STATE_KEYS)
         agent = sac.init(
             agent_key,
             obs,
             env.action_size,
-            dataclasses.replace(self.sac_config, share_encoder=pipe.share_encoder),
+            dataclasses.replace(self.sac_config, share_encoder=share),
             encoder=encoder,
+            critic_encoder=critic_encoder,
         )
         aux = None
         if pipe.contrastive:
@@ -377,7 +404,7 @@ class Trainer:
 
         def act(state: TrainState, warm: jax.Array, act_key, random_key) -> jax.Array:
             """The policy's sampled action, uniform random ones until the buffer is warm."""
-            obs = _select(state.env.obs, pipe.obs_keys)
+            obs = _select(state.env.obs, self.obs_keys)
             policy_action = sac.select_action(state.agent, obs, act_key)
             random_action = jax.random.uniform(random_key, policy_action.shape, minval=-1, maxval=1)
             return jnp.where(warm, policy_action, random_action)
@@ -401,7 +428,7 @@ class Trainer:
             )
             env_state = vec.step(reset_next(state.env, at.keys, at.reset), action)
             env_state = _begin_episodes(env_state, at.reset)
-            slot = replay.make_step(_select(state.env.obs, pipe.obs_keys), action, env_state)
+            slot = replay.make_step(_select(state.env.obs, self.obs_keys), action, env_state)
             # A round's last slot closes its block: its next obs is not stored.
             slot["boundary"] = slot["boundary"] | at.last
             if state.demo_buffer is None:  # prefill: the demos go first into the main buffer
@@ -416,7 +443,7 @@ class Trainer:
             if state.demo_phase is None:
                 action = act(state, warm, act_key, random_key)
                 env_state = vec.step(state.env, action)
-                obs = _select(state.env.obs, pipe.obs_keys)
+                obs = _select(state.env.obs, self.obs_keys)
                 buffer = replay.add(state.buffer, replay.make_step(obs, action, env_state))
                 state = state.replace(env=env_state, buffer=buffer, key=key)
                 ended, env_steps = env_state.done, state.env_steps + 1

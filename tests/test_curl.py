@@ -317,6 +317,67 @@ def test_bf16_encoders_keep_the_losses_within_1_percent_of_float32(agent_and_cur
     np.testing.assert_allclose(halved, full, rtol=BF16_TOLERANCE)
 
 
+def test_an_asymmetric_critic_reads_the_state_and_the_actor_trains_the_encoder():
+    """`TrainConfig.asymmetric_critic`: the critic has no pixel encoder and reads the true
+    state; the actor loss trains the actor's encoder, which is also CURL's query encoder."""
+    cfg = dataclasses.replace(SAC_CONFIG, share_encoder=False)
+    state_obs = {"tip": jnp.ones((B, 3)), "target": jnp.zeros((B, 3))}
+    batch = _batch(jax.random.key(30), (2, B))
+    for part in ("obs", "next_obs"):
+        batch[part] = {
+            **batch[part],
+            **{k: jnp.broadcast_to(v, (2, *v.shape)) for k, v in state_obs.items()},
+        }
+
+    @_jit
+    def init(key):
+        k1, k2 = jax.random.split(key)
+        obs = {**_obs(jax.random.key(0)), **state_obs}
+        critic_encoder = networks.ConcatEncoder(keys=networks.STATE_KEYS)
+        agent = sac.init(k1, obs, 6, cfg, curl.make_encoder(CURL_CONFIG), critic_encoder)
+        return agent, curl.init(k2, agent, CURL_CONFIG)
+
+    agent, state = init(jax.random.key(31))
+    assert networks.PIXEL_ENCODER not in agent.critic_params.get("encoder", {})
+    assert _trees_equal(
+        curl.query_params(agent), agent.actor_params["encoder"][networks.PIXEL_ENCODER]
+    )
+    one = jax.tree.map(lambda x: x[0], batch)
+    grads, _ = _jit(jax.grad(sac.actor_loss, has_aux=True))(
+        agent.actor_params, agent, one, jax.random.key(32)
+    )
+    assert any(np.any(g != 0) for g in _leaves(grads["encoder"]))
+    # The critic's Q moves with the state alone, not with the frames.
+    frames = {**one["obs"], "pixels": 255 - one["obs"]["pixels"]}
+    q = _jit(agent.critic.apply)({"params": agent.critic_params}, one["obs"], one["action"])
+    q_frames = _jit(agent.critic.apply)({"params": agent.critic_params}, frames, one["action"])
+    np.testing.assert_array_equal(q, q_frames)
+
+    new_agent, new_state, metrics = _jit(curl.update)(agent, state, batch, jax.random.key(33))
+    assert all(np.isfinite(float(metrics[k])) for k in SAC_LOSS_KEYS + CURL_KEYS)
+    encoder = new_agent.actor_params["encoder"][networks.PIXEL_ENCODER]
+    assert not _trees_equal(encoder, agent.actor_params["encoder"][networks.PIXEL_ENCODER])
+    assert _trees_equal(curl.query_params(new_agent), encoder)
+    assert not _trees_equal(new_state.key_params, state.key_params)
+
+
+def test_an_asymmetric_run_stores_the_state_its_critic_reads():
+    trainer = dataclasses.replace(
+        CURL_TRAINER, config=dataclasses.replace(CURL_TRAINER.config, asymmetric_critic=True)
+    )
+    assert trainer.obs_keys == ("joints", "pixels", "tip", "target")
+    fresh = jax.eval_shape(trainer.init, jax.random.key(0))
+    assert set(fresh.buffer.data["obs"]) == {"joints", "pixels", "tip", "target"}
+    assert networks.PIXEL_ENCODER not in fresh.agent.critic_params.get("encoder", {})
+    assert not fresh.agent.config.share_encoder
+    # The epoch traces, its learn branch included (the critic's batch holds the state).
+    after, metrics = jax.eval_shape(trainer.make_epoch(), fresh)
+    assert jax.tree.structure(after) == jax.tree.structure(fresh)
+    assert {"train/critic_loss", "train/curl_loss"} <= set(metrics)
+    with pytest.raises(ValueError, match="asymmetric-critic.*learns from frames"):
+        training.TrainConfig(pipeline="state", asymmetric_critic=True)
+
+
 def test_contrastive_step_alone_moves_key_encoder_by_tau(agent_and_curl):
     agent, state = agent_and_curl
     frames = _frames(jax.random.key(16))
