@@ -223,7 +223,7 @@ def init(
         action_size: |A|; actions live in [-1, 1].
         cfg: hyperparameters.
         encoder: obs dict -> (B, F) features; None: `ConcatEncoder` of `joints` and `target`.
-        critic_encoder: the critic's, if not `encoder` (the true state's, for pixels' actor).
+        critic_encoder: the critic's, if not `encoder` (an asymmetric actor-critic's state encoder).
     """
     actor, critic = make_networks(action_size, cfg, encoder, critic_encoder)
     actor_key, critic_key = jax.random.split(key)
