@@ -5,7 +5,8 @@
 # buffer); one seed each, four runs at once, so the wall clocks are shared-GPU figures. The cell
 # ran at the GPU preset's 16 updates per env step without cloning. Without augmentation a
 # raw-image critic overfits its replay (DrQ's finding), and a high update ratio gives it more
-# passes to do so; cloning the demos lifted every pipeline that clones (docs/RESULTS.md). Each curve into $OUT/image_<name>.csv.
+# passes to do so; cloning the demos lifted every pipeline that clones (docs/RESULTS.md). Each
+# curve into $OUT/image_<name>.csv.
 #
 # From the repo root on the GPU machine, with .whl carried:   bash bench/gpu_image_sweep.sh
 source bench/gpu_setup.sh

@@ -63,9 +63,10 @@ class Pipeline:
     on where cloning was measured to lift the pipeline (docs/RESULTS.md: `state`, the detector
     pipelines); off for the frame pipelines, not measured there."""
     gpu_updates_per_step: int | None = None
-    """Updates per env step of the GPU recipe (`runs.sac_config`) where its 16 over-fits; None:
-    the preset's. `image` takes 4: with demos, one seed on an H100 reached 89.6% at 2,000
-    episodes at 4, 77.4% at 8 and 27-39% (3 seeds) at 16 (docs/RESULTS.md)."""
+    """Updates per env step of the GPU recipe (`runs.sac_config`) where the preset's 16 was
+    measured to learn less; None: the preset's. `image` takes 4: with demos, one seed on an H100
+    reached 89.6% at 2,000 episodes at 4 and 77.4% at 8; 3 seeds on an H200 reached 32.0%
+    (27.1-38.8) at 3,000 at 16 (docs/RESULTS.md)."""
     shift: int = 0
     """DrQ's random shift (Kostrikov, Yarats, Fergus 2020): every replay batch's frames (obs
     and next obs, each its own offset) are edge-padded by `shift` px and cropped back to their

@@ -78,7 +78,8 @@ LAM_BITS = 8  # precision of the Lambert term in the packed hit key
 EXACT = jax.lax.Precision.HIGHEST
 """Precision of every product of poses: at XLA's default an H100 multiplies in TF32 (10 mantissa
 bits), which moved 24% of the JAX caster's depths by more than 1e-4 relative (up to 7%) from the
-same caster on the CPU (docs/PERFORMANCE.md). These products are per env, not per pixel: free."""
+same caster on the CPU (docs/PERFORMANCE.md). These products are per env, not per pixel (their
+cost on a GPU is not measured)."""
 _DEFAULT_RGBA = (0.5, 0.5, 0.5, 1.0)
 
 

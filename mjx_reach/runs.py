@@ -116,19 +116,20 @@ def sac_config(
     """
     base = {"paper": sac.SACConfig.paper, "gpu": sac.SACConfig}.get(preset, default_sac_config)()
     given = {k: v for k, v in overrides.items() if v is not None}
-    frames = "pixels" in get_pipeline(pipeline).obs_keys
+    pipe = get_pipeline(pipeline)
+    frames = "pixels" in pipe.obs_keys
     defaults: dict[str, Any] = {}
     if reward == "sparse":
         defaults.update(init_alpha=SPARSE_INIT_ALPHA, backup_entropy=False)
-    if get_pipeline(pipeline).clone_demos and separate_demos:
+    if pipe.clone_demos and separate_demos:
         defaults["bc_weight"] = DEMO_BC_WEIGHT
     if given.get("bc_weight", defaults.get("bc_weight")):
         defaults["target_entropy"] = BC_TARGET_ENTROPY
     if frames:
         # The detector pipelines render too, but store 8 to 16 floats a step: the preset's.
         defaults["buffer_size"] = min(base.buffer_size, PIXEL_BUFFER_SIZE)
-        if _gpu_recipe(preset) and get_pipeline(pipeline).gpu_updates_per_step:
-            defaults["updates_per_step"] = get_pipeline(pipeline).gpu_updates_per_step
+        if _gpu_recipe(preset) and pipe.gpu_updates_per_step:
+            defaults["updates_per_step"] = pipe.gpu_updates_per_step
     elif _gpu_recipe(preset):
         cloning = reward == "sparse" and given.get("bc_weight", defaults.get("bc_weight"))
         defaults["updates_per_step"] = (

@@ -100,7 +100,7 @@ class TrainConfig:
             raise ValueError(
                 f"{_named('demo_fraction')} must be in (0, 1), got {self.demo_fraction}"
             )
-        if self.asymmetric_critic and not get_pipeline(self.pipeline).share_encoder:
+        if self.asymmetric_critic and "pixels" not in get_pipeline(self.pipeline).obs_keys:
             raise ValueError(
                 f"{_named('asymmetric_critic')} gives the critic the true state in place of the "
                 f"frames: it needs a pipeline that learns from frames (image, image-aug, curl), "

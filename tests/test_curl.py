@@ -321,18 +321,18 @@ def test_an_asymmetric_critic_reads_the_state_and_the_actor_trains_the_encoder()
     """`TrainConfig.asymmetric_critic`: the critic has no pixel encoder and reads the true
     state; the actor loss trains the actor's encoder, which is also CURL's query encoder."""
     cfg = dataclasses.replace(SAC_CONFIG, share_encoder=False)
-    state_obs = {"tip": jnp.ones((B, 3)), "target": jnp.zeros((B, 3))}
+
+    def with_state(obs: dict[str, jax.Array]) -> dict[str, jax.Array]:
+        lead = obs["joints"].shape[:-1]
+        return {**obs, "tip": jnp.ones(lead + (3,)), "target": jnp.zeros(lead + (3,))}
+
     batch = _batch(jax.random.key(30), (2, B))
-    for part in ("obs", "next_obs"):
-        batch[part] = {
-            **batch[part],
-            **{k: jnp.broadcast_to(v, (2, *v.shape)) for k, v in state_obs.items()},
-        }
+    batch["obs"], batch["next_obs"] = with_state(batch["obs"]), with_state(batch["next_obs"])
 
     @_jit
     def init(key):
         k1, k2 = jax.random.split(key)
-        obs = {**_obs(jax.random.key(0)), **state_obs}
+        obs = with_state(_obs(jax.random.key(0)))
         critic_encoder = networks.ConcatEncoder(keys=networks.STATE_KEYS)
         agent = sac.init(k1, obs, 6, cfg, curl.make_encoder(CURL_CONFIG), critic_encoder)
         return agent, curl.init(k2, agent, CURL_CONFIG)
