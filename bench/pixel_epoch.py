@@ -11,10 +11,13 @@ Four epochs of the same size are compiled and timed, each as `train.py` runs it 
 so physics = A, rendering = B - A, SAC = C - A, encoders = D - B - (C - A), and D is the
 epoch's env steps/s and updates/s. Collect-only epochs keep `min_replay_size` out of reach.
 D is timed first and every epoch is printed as it comes (a call cut short keeps them);
-`--epochs D` times D alone (about a quarter of the compiling).
+`--epochs D` times D alone (about a quarter of the compiling). `--profile DIR` then traces one
+more epoch D with `jax.profiler` (a Perfetto trace under DIR; no second compile) and prints where
+its device time went: busy share of the wall clock, and the kernels that took most of it.
 
     python bench/pixel_epoch.py --pipeline curl --num-envs 64      # GPU
     python bench/pixel_epoch.py --pipeline curl --num-envs 64 --epochs D --compute-dtype bfloat16
+    python bench/pixel_epoch.py --pipeline curl --num-envs 64 --epochs D --profile /tmp/prof
     python bench/pixel_epoch.py --pipeline image --num-envs 4 --batch-size 16 \
         --updates-per-step 2 --steps 10 --image-size 16           # a CPU check of the script
 """
@@ -22,7 +25,11 @@ D is timed first and every epoch is printed as it comes (a call cut short keeps 
 from __future__ import annotations
 
 import argparse
+import collections
 import dataclasses
+import gzip
+import json
+import pathlib
 import time
 
 import jax
@@ -31,8 +38,14 @@ from mjx_reach import curl, sac, training
 from mjx_reach.env import EnvConfig
 
 
-def time_epoch(trainer: training.Trainer, repeats: int) -> float:
-    """Best wall seconds of one jitted epoch (after a compile + warm-up epoch)."""
+def time_epoch(
+    trainer: training.Trainer, repeats: int, trace_dir: str | None = None
+) -> tuple[float, pathlib.Path | None, float]:
+    """Best wall seconds of one jitted epoch (after a compile + warm-up epoch).
+
+    With `trace_dir`, one more epoch is traced with `jax.profiler` (Perfetto); -> (best seconds,
+    the trace file or None, the traced epoch's seconds).
+    """
     state = jax.jit(trainer.init)(jax.random.key(0))
     epoch = jax.jit(trainer.make_epoch(), donate_argnums=0)
     state, _ = jax.block_until_ready(epoch(state))
@@ -41,7 +54,75 @@ def time_epoch(trainer: training.Trainer, repeats: int) -> float:
         start = time.perf_counter()
         state, _ = jax.block_until_ready(epoch(state))
         best = min(best, time.perf_counter() - start)
-    return best
+    if trace_dir is None:
+        return best, None, float("nan")
+    with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
+        start = time.perf_counter()
+        jax.block_until_ready(epoch(state))
+        traced = time.perf_counter() - start
+    traces = pathlib.Path(trace_dir).rglob("perfetto_trace.json.gz")
+    return best, max(traces, key=lambda p: p.stat().st_mtime), traced
+
+
+def kernel_kind(name: str) -> str:
+    """A coarse kind of a device kernel, from its name (cuDNN/cuBLAS/XLA naming)."""
+    lowered = name.lower()
+    for kind, marks in (
+        ("convolution", ("conv", "cudnn", "implicit_gemm", "wgrad", "dgrad", "xmma_fprop")),
+        ("matmul", ("gemm", "cutlass", "cublas", "sm90_xmma", "triton_gemm", "dot")),
+        ("copy / memset", ("memcpy", "memset", "copy")),
+        ("reduction", ("reduce", "reduction")),
+        ("sort / gather / scatter", ("sort", "gather", "scatter", "dynamic_slice", "dynamic-")),
+        ("fusion (elementwise)", ("fusion", "loop_", "input_", "triton")),
+    ):
+        if any(mark in lowered for mark in marks):
+            return kind
+    return "other"
+
+
+def summarise_trace(path: pathlib.Path, wall: float, top: int = 25) -> list[str]:
+    """Lines on the device events of a Perfetto trace: busy time, by kind, the top kernels."""
+    events = json.loads(gzip.decompress(path.read_bytes()))["traceEvents"]
+    devices = {
+        e["pid"]
+        for e in events
+        if e.get("ph") == "M"
+        and e.get("name") == "process_name"
+        and "/device:" in e["args"]["name"]
+        and "CPU" not in e["args"]["name"]
+    }
+    kernels = [e for e in events if e.get("ph") == "X" and e.get("pid") in devices]
+    if not kernels:
+        return [f"  no device events in {path} (a CPU run, or no CUPTI): nothing to summarise"]
+    intervals = sorted((e["ts"], e["ts"] + e["dur"]) for e in kernels)
+    busy, end = 0.0, -float("inf")
+    for start, stop in intervals:  # union of the kernels' intervals, in microseconds
+        busy += max(0.0, stop - max(start, end))
+        end = max(end, stop)
+    total = sum(e["dur"] for e in kernels)
+    by_kind: collections.Counter[str] = collections.Counter()
+    by_name: collections.Counter[str] = collections.Counter()
+    count: collections.Counter[str] = collections.Counter()
+    for e in kernels:
+        by_kind[kernel_kind(e["name"])] += e["dur"]
+        by_name[e["name"]] += e["dur"]
+        count[e["name"]] += 1
+    lines = [
+        f"  profile ({path}): {len(kernels):,} device events, mean {total / len(kernels):.1f} us; "
+        f"busy {busy / 1e6:.3f} s of the traced epoch's {wall:.3f} s "
+        f"({100 * busy / 1e6 / wall:.1f}%)",
+        "  by kind (share of summed event time):",
+    ]
+    lines += [
+        f"    {k:<26} {v / 1e6:8.3f} s {100 * v / total:5.1f}%" for k, v in by_kind.most_common()
+    ]
+    lines.append(f"  top {top} kernels: seconds, share, calls, mean us, name")
+    for name, seconds in by_name.most_common(top):
+        lines.append(
+            f"    {seconds / 1e6:7.3f} s {100 * seconds / total:5.1f}% {count[name]:7,} "
+            f"{seconds / count[name]:8.1f}  {name[:110]}"
+        )
+    return lines
 
 
 def make_trainer(
@@ -93,6 +174,11 @@ def main() -> None:
         default=list("ABCD"),
         help="which epochs to time (D alone: the epoch's env steps/s and updates/s)",
     )
+    parser.add_argument(
+        "--profile",
+        metavar="DIR",
+        help="then trace one more epoch D into DIR and print where its device time went",
+    )
     args = parser.parse_args()
     backend = args.render_backend or ("pallas" if jax.default_backend() == "gpu" else "jax")
     env_config = EnvConfig(image_size=args.image_size, render_backend=backend)
@@ -121,7 +207,8 @@ def main() -> None:
     t = {}
     for name in sorted(set(args.epochs), key="DABC".index):
         start = time.perf_counter()
-        t[name] = time_epoch(trainer(*builds[name]), args.repeats)
+        trace_dir = args.profile if name == "D" else None
+        t[name], trace, traced = time_epoch(trainer(*builds[name]), args.repeats, trace_dir)
         spent = time.perf_counter() - start
         line = f"  epoch {name}: {t[name]:.3f} s (compile and timing {spent:.0f} s)"
         if name == "D":
@@ -129,6 +216,8 @@ def main() -> None:
             updates = args.steps * args.updates_per_step
             line += f" = {steps / t['D']:,.1f} env steps/s, {updates / t['D']:,.1f} updates/s"
         print(line, flush=True)
+        if trace is not None:
+            print("\n".join(summarise_trace(trace, traced)), flush=True)
     if set(t) != set("ABCD"):
         return
     parts = {
