@@ -18,6 +18,7 @@ its device time went: busy share of the wall clock, and the kernels that took mo
     python bench/pixel_epoch.py --pipeline curl --num-envs 64      # GPU
     python bench/pixel_epoch.py --pipeline curl --num-envs 64 --epochs D --compute-dtype bfloat16
     python bench/pixel_epoch.py --pipeline curl --num-envs 64 --epochs D --profile /tmp/prof
+    python bench/pixel_epoch.py --pipeline curl --num-envs 64 --epochs D --curl-update joint
     python bench/pixel_epoch.py --pipeline image --num-envs 4 --batch-size 16 \
         --updates-per-step 2 --steps 10 --image-size 16           # a CPU check of the script
 """
@@ -132,10 +133,11 @@ def make_trainer(
     config: sac.SACConfig,
     env_config: EnvConfig,
     compute_dtype: str = "float32",
+    curl_update: str = "separate",
 ) -> training.Trainer:
     """The `Trainer` of one epoch of `steps` env steps, as train.py builds it."""
     train_config = training.TrainConfig(pipeline=pipeline, num_envs=num_envs, steps_per_epoch=steps)
-    curl_config = curl.CurlConfig(compute_dtype=compute_dtype)
+    curl_config = curl.CurlConfig(compute_dtype=compute_dtype, update=curl_update)
     return training.Trainer(train_config, env_config, config, curl_config)
 
 
@@ -168,6 +170,12 @@ def main() -> None:
         help="the curl encoders' compute dtype (CurlConfig.compute_dtype; curl pipeline only)",
     )
     parser.add_argument(
+        "--curl-update",
+        choices=("separate", "joint"),
+        default="separate",
+        help="the curl step (CurlConfig.update): CURL's two steps, or one that encodes once",
+    )
+    parser.add_argument(
         "--epochs",
         nargs="+",
         choices=tuple("ABCD"),
@@ -187,14 +195,21 @@ def main() -> None:
 
     def trainer(pipeline: str, config: sac.SACConfig) -> training.Trainer:
         return make_trainer(
-            pipeline, args.num_envs, args.steps, config, env_config, args.compute_dtype
+            pipeline,
+            args.num_envs,
+            args.steps,
+            config,
+            env_config,
+            args.compute_dtype,
+            args.curl_update,
         )
 
     device = jax.devices()[0]
     print(
         f"{args.pipeline} epoch on {device.platform} ({device.device_kind}): {args.num_envs} "
         f"envs x {args.steps} steps, {args.updates_per_step} updates of batch {args.batch_size} "
-        f"per step, {args.image_size}px frames, {backend} renderer, {args.compute_dtype} encoders",
+        f"per step, {args.image_size}px frames, {backend} renderer, {args.compute_dtype} encoders, "
+        f"{args.curl_update} curl update",
         flush=True,
     )
     # D first and each printed as it comes: a run cut short keeps the epoch's own figures.

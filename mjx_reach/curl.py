@@ -30,6 +30,12 @@ exactly the centre crop of the padded frame, and the ball can be anywhere in the
 `pad=0, crop_size=56` gives CURL's crop from a larger render instead (64 -> 56); the encoder then
 centre-crops whole frames to 56 when acting (`networks.ConvEncoder.crop_size`).
 
+`CurlConfig.update="joint"` instead encodes each view once per step (`sac.encode_once_step`,
+DrQ-v2's order): InfoNCE on the query view's features is added to the critic loss, so one
+backward pass trains the encoder (with the critic's Adam) and W (with CURL's); the actor reads
+the detached features of before the critic step, and the target both actor and heads read the
+online features of the next frames. 3 forward passes and 1 backward instead of 5 and 2.
+
 The same shift without the contrastive loss (`shift_update`, DrQ's augmentation alone) trains
 the `image-aug` pipeline.
 """
@@ -76,6 +82,13 @@ class CurlConfig:
     """Adam learning rate of the contrastive step over the encoder and W (CURL's encoder_lr)."""
     key_tau: float = 0.05
     """Momentum (EMA) step size of the key encoder (CURL's encoder_tau)."""
+    update: Literal["separate", "joint"] = "separate"
+    """`separate`: CURL's code, a SAC step then a contrastive Adam step of (encoder, W) on the
+    re-encoded query view. `joint`: one step that encodes each view once (`sac.encode_once_step`,
+    DrQ-v2's order): InfoNCE is added to the critic loss, so the encoder takes one Adam step (the
+    critic's) on both gradients and W its own; the actor reuses the critic's features, and the
+    target reads the online encoder's features of the next frames. 3 encoder forward passes and
+    1 backward per step instead of 5 and 2."""
     compute_dtype: Literal["float32", "bfloat16"] = "float32"
     """Dtype the encoder's convs and dense layer compute in (all its copies: the critic's, the
     actor's, the target's and the key encoder); params, LayerNorm, features and every loss stay
@@ -95,6 +108,10 @@ class CurlConfig:
             raise ValueError(f"{_named('key_tau')} must be in (0, 1], got {self.key_tau}")
         if self.lr <= 0:
             raise ValueError(f"{_named('lr')} must be > 0, got {self.lr}")
+        if self.update not in ("separate", "joint"):
+            raise ValueError(
+                f"{_named('update')} must be 'separate' or 'joint', got {self.update!r}"
+            )
         if self.compute_dtype not in ("float32", "bfloat16"):
             raise ValueError(
                 f"{_named('compute_dtype')} must be 'float32' or 'bfloat16', got "
@@ -280,7 +297,8 @@ class CurlState:
     w: jax.Array
     """(latent_dim, latent_dim) bilinear similarity."""
     opt_state: optax.OptState
-    """Adam over `{"encoder": query encoder params, "w": w}`."""
+    """Adam over `{"encoder": query encoder params, "w": w}` (`update="joint"`: `{"w": w}`; the
+    critic's Adam steps the encoder)."""
     step: jax.Array
     """Contrastive steps taken (int32)."""
     config: CurlConfig = struct.field(pytree_node=False)
@@ -312,11 +330,18 @@ def query_params(agent: sac.SACState) -> Any:
 def init(key: jax.Array, agent: sac.SACState, cfg: CurlConfig = CurlConfig()) -> CurlState:
     """Key encoder = a copy of the query encoder; W ~ U[0, 1) as in the CURL code."""
     encoder = query_params(agent)
+    if cfg.update == "joint" and _query_owner(agent) != "critic_params":
+        raise ValueError(
+            f"{_named('update')} 'joint' adds InfoNCE to the critic loss, so it needs the "
+            "critic's pixel encoder; a critic of the true state (--asymmetric-critic) has none: "
+            "use --curl.update separate"
+        )
     w = jax.random.uniform(key, (cfg.latent_dim, cfg.latent_dim), jnp.float32)
+    trained = {"w": w} if cfg.update == "joint" else {"encoder": encoder, "w": w}
     return CurlState(
         key_params=encoder,
         w=w,
-        opt_state=make_optimizer(cfg).init({"encoder": encoder, "w": w}),
+        opt_state=make_optimizer(cfg).init(trained),
         step=jnp.zeros((), jnp.int32),
         config=cfg,
     )
@@ -331,6 +356,17 @@ def _with_query_params(agent: sac.SACState, encoder: Any) -> sac.SACState:
     if owner == "critic_params" and agent.config.share_encoder:
         agent = agent.replace(actor_params={**agent.actor_params, "encoder": new_encoder})
     return agent
+
+
+def _info_nce(
+    query: jax.Array, key: jax.Array, w: jax.Array, mask: jax.Array | None
+) -> tuple[jax.Array, Metrics]:
+    """InfoNCE of `(B, Z)` queries against their keys, and the share of rows ranked right."""
+    logits = info_nce_logits(query, key, w)
+    loss = info_nce_loss(logits, mask)
+    hit = (jnp.argmax(logits, axis=1) == jnp.arange(logits.shape[0])).astype(jnp.float32)
+    accuracy = jnp.mean(hit) if mask is None else jnp.sum(hit * mask) / jnp.maximum(mask.sum(), 1)
+    return loss, {"train/curl_loss": loss, "train/curl_accuracy": accuracy}
 
 
 def contrastive_loss(
@@ -351,11 +387,7 @@ def contrastive_loss(
     encoder = make_pixel_encoder(state.config)
     query = encoder.apply({"params": params["encoder"]}, query_obs)  # (B, Z)
     key = jax.lax.stop_gradient(encoder.apply({"params": state.key_params}, key_obs))
-    logits = info_nce_logits(query, key, params["w"])
-    loss = info_nce_loss(logits, mask)
-    hit = (jnp.argmax(logits, axis=1) == jnp.arange(logits.shape[0])).astype(jnp.float32)
-    accuracy = jnp.mean(hit) if mask is None else jnp.sum(hit * mask) / jnp.maximum(mask.sum(), 1)
-    return loss, {"train/curl_loss": loss, "train/curl_accuracy": accuracy}
+    return _info_nce(query, key, params["w"], mask)
 
 
 def contrastive_step(
@@ -386,6 +418,8 @@ def gradient_step(
     agent: sac.SACState, state: CurlState, batch: sac.Batch, key: jax.Array
 ) -> tuple[sac.SACState, CurlState, Metrics]:
     """Crop, one SAC step on the query views, then one contrastive step (a (B, ...) batch)."""
+    if state.config.update == "joint":
+        return joint_gradient_step(agent, state, batch, key)
     crop_key, sac_key = jax.random.split(key)
     batch, positive = augment(crop_key, batch, state.config)
     agent, metrics = sac.gradient_step(agent, batch, sac_key)
@@ -393,6 +427,34 @@ def gradient_step(
         agent, state, batch["obs"]["pixels"], positive, batch.get("mask")
     )
     return agent, state, {**metrics, **curl_metrics}
+
+
+def joint_gradient_step(
+    agent: sac.SACState, state: CurlState, batch: sac.Batch, key: jax.Array
+) -> tuple[sac.SACState, CurlState, Metrics]:
+    """`update="joint"`: crop, then one `sac.encode_once_step` with InfoNCE added to the critic
+    loss on the query view's features; W's Adam step, then the key encoder's EMA step."""
+    cfg = state.config
+    crop_key, sac_key = jax.random.split(key)
+    batch, positive = augment(crop_key, batch, cfg)
+    encoder = make_pixel_encoder(cfg)
+    keys = jax.lax.stop_gradient(encoder.apply({"params": state.key_params}, positive))
+    mask = batch.get("mask")
+
+    def info_nce(w: jax.Array, features: jax.Array) -> tuple[jax.Array, Metrics]:
+        # PixelStateEncoder's features: the pixel latent first, then the joints.
+        return _info_nce(features[..., : cfg.latent_dim], keys, w, mask)
+
+    agent, w_grad, metrics = sac.encode_once_step(agent, batch, sac_key, state.w, info_nce)
+    params = {"w": state.w}
+    updates, opt_state = make_optimizer(cfg).update({"w": w_grad}, state.opt_state, params)
+    state = state.replace(
+        key_params=ema_update(query_params(agent), state.key_params, cfg.key_tau),
+        w=optax.apply_updates(params, updates)["w"],
+        opt_state=opt_state,
+        step=state.step + 1,
+    )
+    return agent, state, metrics
 
 
 def update(

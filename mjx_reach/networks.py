@@ -113,9 +113,14 @@ class Actor(nn.Module):
     log_std_max: float = 2.0
 
     @nn.compact
-    def __call__(self, obs: Mapping[str, jax.Array]) -> tuple[jax.Array, jax.Array]:
-        encoder = self.encoder if self.encoder is not None else ConcatEncoder(name="encoder")
-        features = encoder(obs)
+    def __call__(
+        self, obs: Mapping[str, jax.Array], features: jax.Array | None = None
+    ) -> tuple[jax.Array, jax.Array]:
+        """`features`: the encoder's output for `obs`, computed by the caller (the encoder is
+        then skipped: `sac.encode_once_step` encodes each batch once for actor and critic)."""
+        if features is None:
+            encoder = self.encoder if self.encoder is not None else ConcatEncoder(name="encoder")
+            features = encoder(obs)
         if self.detach_encoder:
             features = jax.lax.stop_gradient(features)
         x = MLP(self.hidden_sizes, activate_final=True, use_layer_norm=self.use_layer_norm)(
@@ -156,9 +161,13 @@ class DoubleCritic(nn.Module):
     use_layer_norm: bool = False
 
     @nn.compact
-    def __call__(self, obs: Mapping[str, jax.Array], action: jax.Array) -> jax.Array:
-        encoder = self.encoder if self.encoder is not None else ConcatEncoder(name="encoder")
-        features = encoder(obs)
+    def __call__(
+        self, obs: Mapping[str, jax.Array], action: jax.Array, features: jax.Array | None = None
+    ) -> jax.Array:
+        """`features`: the encoder's output for `obs`, made by the caller (skips the encoder)."""
+        if features is None:
+            encoder = self.encoder if self.encoder is not None else ConcatEncoder(name="encoder")
+            features = encoder(obs)
         heads = nn.vmap(
             QHead,
             variable_axes={"params": 0},

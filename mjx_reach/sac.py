@@ -262,19 +262,27 @@ def _masked_mean(x: jax.Array, mask: jax.Array | None) -> jax.Array:
     return jnp.sum(x * mask) / jnp.maximum(jnp.sum(mask), 1.0)
 
 
-def _policy(state: SACState, actor_params: Any, obs: Any, key: jax.Array):
-    mean, log_std = state.actor.apply({"params": actor_params}, obs)
+def _policy(
+    state: SACState, actor_params: Any, obs: Any, key: jax.Array, features: jax.Array | None = None
+):
+    mean, log_std = state.actor.apply({"params": actor_params}, obs, features)
     return networks.sample_tanh_gaussian(key, mean, log_std)
 
 
-def soft_target(state: SACState, batch: Batch, key: jax.Array) -> jax.Array:
+def soft_target(
+    state: SACState, batch: Batch, key: jax.Array, next_features: jax.Array | None = None
+) -> jax.Array:
     """Critic target y (B,) = r + gamma (1 - terminal) (min_i Q'_i(s', a') - alpha log pi(a'|s')).
 
     `key` draws a' ~ pi(.|s') with the current actor; the result carries no gradient.
+    `next_features`: the online encoder's features of s', read by the actor and by the target
+    heads in place of their own encoders (DrQ-v2's target; `encode_once_step`).
     """
-    next_action, next_log_prob = _policy(state, state.actor_params, batch["next_obs"], key)
+    next_action, next_log_prob = _policy(
+        state, state.actor_params, batch["next_obs"], key, next_features
+    )
     next_q = state.critic.apply(
-        {"params": state.target_critic_params}, batch["next_obs"], next_action
+        {"params": state.target_critic_params}, batch["next_obs"], next_action, next_features
     )  # (num_qs, B)
     alpha = state.alpha
     soft_value = jnp.min(next_q, axis=0)
@@ -286,11 +294,17 @@ def soft_target(state: SACState, batch: Batch, key: jax.Array) -> jax.Array:
 
 
 def critic_loss(
-    critic_params: Any, state: SACState, batch: Batch, key: jax.Array
+    critic_params: Any,
+    state: SACState,
+    batch: Batch,
+    key: jax.Array,
+    features: jax.Array | None = None,
+    next_features: jax.Array | None = None,
 ) -> tuple[jax.Array, Metrics]:
-    """Sum over critics of the (masked) mean squared error to `soft_target`."""
-    y = soft_target(state, batch, key)
-    q = state.critic.apply({"params": critic_params}, batch["obs"], batch["action"])
+    """Sum over critics of the (masked) mean squared error to `soft_target`; `features` and
+    `next_features` are encodings of `obs` and `next_obs` made by the caller (None: encode)."""
+    y = soft_target(state, batch, key, next_features)
+    q = state.critic.apply({"params": critic_params}, batch["obs"], batch["action"], features)
     mask = batch.get("mask")
     loss = sum(_masked_mean((q_i - y) ** 2, mask) for q_i in q)
     return loss, {
@@ -301,12 +315,18 @@ def critic_loss(
 
 
 def actor_loss(
-    actor_params: Any, state: SACState, batch: Batch, key: jax.Array
+    actor_params: Any,
+    state: SACState,
+    batch: Batch,
+    key: jax.Array,
+    features: jax.Array | None = None,
 ) -> tuple[jax.Array, tuple[Metrics, jax.Array]]:
     """mean(alpha * log pi(a|s) - min_i Q_i(s, a)), a reparameterised, + the BC term of
-    `SACConfig.bc_weight` on demo rows; aux: metrics, log pi (B,)."""
-    action, log_prob = _policy(state, actor_params, batch["obs"], key)
-    q = jnp.min(state.critic.apply({"params": state.critic_params}, batch["obs"], action), axis=0)
+    `SACConfig.bc_weight` on demo rows; aux: metrics, log pi (B,). `features`: an encoding of
+    `obs` made by the caller, read by actor and critic alike (None: each encodes `obs`)."""
+    action, log_prob = _policy(state, actor_params, batch["obs"], key, features)
+    q = state.critic.apply({"params": state.critic_params}, batch["obs"], action, features)
+    q = jnp.min(q, axis=0)
     alpha = state.alpha
     mask = batch.get("mask")
     loss = _masked_mean(alpha * log_prob - q, mask)
@@ -344,32 +364,35 @@ def _adam_step(
     return optax.apply_updates(params, updates), opt_state
 
 
-def gradient_step(state: SACState, batch: Batch, key: jax.Array) -> tuple[SACState, Metrics]:
-    """One SAC gradient step on a (B, ...) batch: critic, actor, temperature, target.
-
-    The actor step sees the updated critic; the temperature step uses the log pi of the actor
-    step's sample (drawn with the second half of `key`).
-    """
-    cfg = state.config
-    actor_tx, critic_tx, alpha_tx = make_optimizers(cfg)
-    critic_key, actor_key = jax.random.split(key)
-
-    grads, metrics = jax.grad(critic_loss, has_aux=True)(
-        state.critic_params, state, batch, critic_key
-    )
+def _critic_update(state: SACState, grads: Any) -> SACState:
+    """The critic's Adam step, and the actor's copy of its encoder refreshed (`share_encoder`)."""
+    critic_tx = make_optimizers(state.config)[1]
     params, opt_state = _adam_step(critic_tx, state.critic_params, state.critic_opt_state, grads)
     state = state.replace(critic_params=params, critic_opt_state=opt_state)
-
-    if cfg.share_encoder:
+    if state.config.share_encoder:
         state = state.replace(
             actor_params=_with_critic_encoder(state.actor_params, state.critic_params)
         )
+    return state
+
+
+def _actor_temperature_target(
+    state: SACState,
+    batch: Batch,
+    key: jax.Array,
+    metrics: Metrics,
+    features: jax.Array | None = None,
+) -> tuple[SACState, Metrics]:
+    """The actor step (on the updated critic), the temperature step (on its log pi) and the
+    target critic's Polyak step; `features`: `obs` encoded by the caller (None: encode)."""
+    cfg = state.config
+    actor_tx, _, alpha_tx = make_optimizers(cfg)
     grads, (actor_metrics, log_prob) = jax.grad(actor_loss, has_aux=True)(
-        state.actor_params, state, batch, actor_key
+        state.actor_params, state, batch, key, features
     )
     params, opt_state = _adam_step(actor_tx, state.actor_params, state.actor_opt_state, grads)
     state = state.replace(actor_params=params, actor_opt_state=opt_state)
-    metrics.update(actor_metrics)
+    metrics = {**metrics, **actor_metrics}
 
     grad, alpha_metrics = jax.grad(temperature_loss, has_aux=True)(
         state.log_alpha, log_prob, state.target_entropy, batch.get("mask")
@@ -384,6 +407,76 @@ def gradient_step(state: SACState, batch: Batch, key: jax.Array) -> tuple[SACSta
         state.critic_params, state.target_critic_params, step_size=cfg.tau
     )
     return state.replace(target_critic_params=target, step=state.step + 1), metrics
+
+
+def gradient_step(state: SACState, batch: Batch, key: jax.Array) -> tuple[SACState, Metrics]:
+    """One SAC gradient step on a (B, ...) batch: critic, actor, temperature, target.
+
+    The actor step sees the updated critic; the temperature step uses the log pi of the actor
+    step's sample (drawn with the second half of `key`).
+    """
+    critic_key, actor_key = jax.random.split(key)
+    grads, metrics = jax.grad(critic_loss, has_aux=True)(
+        state.critic_params, state, batch, critic_key
+    )
+    state = _critic_update(state, grads)
+    return _actor_temperature_target(state, batch, actor_key, metrics)
+
+
+def encode(state: SACState, critic_params: Any, obs: Mapping[str, jax.Array]) -> jax.Array:
+    """The critic's encoder (params `critic_params["encoder"]`) on `obs`: (B, F) features."""
+    return state.critic.apply({"params": critic_params}, obs, method=lambda m, o: m.encoder(o))
+
+
+AuxLoss = Callable[[Any, jax.Array], tuple[jax.Array, Metrics]]
+"""`(aux_params, features of obs) -> (loss, metrics)`: a loss added to the critic's, whose
+gradient reaches the encoder through the same features (e.g. CURL's InfoNCE)."""
+
+
+def encode_once_step(
+    state: SACState,
+    batch: Batch,
+    key: jax.Array,
+    aux_params: Any = None,
+    aux_loss: AuxLoss | None = None,
+) -> tuple[SACState, Any, Metrics]:
+    """One SAC step that runs the critic's encoder once per observation batch (DrQ-v2's order).
+
+    `f = enc(obs)` carries the critic loss's gradient (and `aux_loss`'s, summed) into the
+    encoder; `f' = sg(enc(next_obs))`, from the same pre-step encoder, feeds both the actor's
+    next action and the target heads (the target critic's own encoder copy is not read); the
+    actor step reads `sg(f)` on the updated heads. `gradient_step` instead re-encodes `obs` after
+    the critic step and `next_obs` with the actor's and the target's encoders: 2 more forward
+    passes. Needs `share_encoder` (the critic owns the encoder the actor copies).
+
+    Returns the new state, the gradient of the summed loss with respect to `aux_params`, and the
+    metrics (the critic's loss without the aux loss, which reports its own).
+    """
+    if not state.config.share_encoder or "encoder" not in state.critic_params:
+        raise ValueError(
+            "encode_once_step needs a critic that owns an encoder with params, shared with the "
+            "actor (SACConfig.share_encoder)"
+        )
+    critic_key, actor_key = jax.random.split(key)
+    next_features = jax.lax.stop_gradient(encode(state, state.critic_params, batch["next_obs"]))
+
+    def loss(critic_params: Any, aux_params: Any) -> tuple[jax.Array, tuple[Metrics, jax.Array]]:
+        features = encode(state, critic_params, batch["obs"])
+        value, metrics = critic_loss(
+            critic_params, state, batch, critic_key, features, next_features
+        )
+        if aux_loss is not None:
+            extra, extra_metrics = aux_loss(aux_params, features)
+            value, metrics = value + extra, {**metrics, **extra_metrics}
+        return value, (metrics, features)
+
+    (grads, aux_grads), (metrics, features) = jax.grad(loss, argnums=(0, 1), has_aux=True)(
+        state.critic_params, aux_params
+    )
+    state = _critic_update(state, grads)
+    features = jax.lax.stop_gradient(features)
+    state, metrics = _actor_temperature_target(state, batch, actor_key, metrics, features)
+    return state, aux_grads, metrics
 
 
 def update(

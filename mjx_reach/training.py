@@ -237,6 +237,12 @@ class Trainer:
             )
         if self.pipeline.contrastive:
             self.curl_config.check_frames(self.env_config.image_size)
+            if cfg.asymmetric_critic and self.curl_config.update == "joint":
+                raise ValueError(
+                    "--curl.update joint (CurlConfig.update) adds InfoNCE to the critic loss, and "
+                    "--asymmetric-critic leaves the critic no pixel encoder: use --curl.update "
+                    "separate with it"
+                )
         if self.env_config.randomize.enabled and not self.pipeline.render:
             raise ValueError(
                 f"randomisation (EnvConfig.randomize, --randomize) changes the camera frames, and "

@@ -282,6 +282,92 @@ def test_a_curl_step_runs_the_encoder_once_per_params_and_view(agent_and_curl):
     assert len(re.findall(r" convolution\(", compiled)) == 5 * layers + backward
 
 
+def test_given_features_skip_the_encoders_and_give_the_same_outputs(agent_and_curl):
+    agent, _ = agent_and_curl
+    batch = _batch(jax.random.key(40))
+    obs, action = batch["obs"], batch["action"]
+
+    @_jit
+    def outputs(agent: sac.SACState, features: jax.Array | None):
+        q = agent.critic.apply({"params": agent.critic_params}, obs, action, features)
+        return q, agent.actor.apply({"params": agent.actor_params}, obs, features)
+
+    features = _jit(sac.encode)(agent, agent.critic_params, obs)
+    assert features.shape == (B, CURL_CONFIG.latent_dim + 6)
+    # The same ops in another jit (fused differently): float32 rounding apart.
+    chex.assert_trees_all_close(
+        outputs(agent, features), outputs(agent, None), rtol=1e-5, atol=1e-6
+    )
+    # Features are all they read: frames of another batch change nothing.
+    other = {**obs, "pixels": 255 - obs["pixels"]}
+    q = _jit(agent.critic.apply)({"params": agent.critic_params}, other, action, features)
+    np.testing.assert_array_equal(q, outputs(agent, features)[0])
+
+
+def test_encode_once_matches_the_critic_step_where_the_encoders_agree(agent_and_curl):
+    """On a fresh state the actor's and the target's encoders equal the critic's, so the one
+    encoding of `next_obs` is theirs too: `encode_once_step`'s critic step (no aux loss) is
+    `gradient_step`'s. Its actor step differs: it reads the features of before the critic step."""
+    agent, _ = agent_and_curl
+    batch, key = _batch(jax.random.key(41)), jax.random.key(42)
+    once, aux_grads, metrics = _jit(sac.encode_once_step)(agent, batch, key)
+    assert aux_grads is None
+    twice, twice_metrics = _jit(sac.gradient_step)(agent, batch, key)
+    chex.assert_trees_all_close(once.critic_params, twice.critic_params, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(
+        metrics["train/critic_loss"], twice_metrics["train/critic_loss"], rtol=1e-6
+    )
+    assert not _trees_equal(once.actor_params["mean"], agent.actor_params["mean"])
+    assert _trees_equal(once.actor_params["encoder"], once.critic_params["encoder"])
+    with pytest.raises(ValueError, match="share_encoder"):
+        sac.encode_once_step(agent.replace(config=SAC_CONFIG), batch, key)
+
+
+def test_a_joint_curl_step_encodes_each_view_once_and_trains_both_losses(agent_and_curl):
+    """`CurlConfig.update="joint"`: 3 forward passes (obs, next obs, the key view) and 1 backward
+    in the program, against the separate update's 7 and 2 (before XLA's CSE)."""
+    agent, state = agent_and_curl
+    joint = dataclasses.replace(CURL_CONFIG, update="joint")
+    state = _jit(functools.partial(curl.init, cfg=joint))(jax.random.key(43), agent)
+    assert set(state.opt_state[0].mu) == {"w"}  # the critic's Adam steps the encoder
+    batch, key = _batch(jax.random.key(44), (2, B)), jax.random.key(45)
+    layers = len(joint.strides)
+    one = jax.tree.map(lambda x: x[0], batch)
+    lowered = _jit(curl.gradient_step).lower(agent, state, one, key)
+    assert lowered.as_text().count("stablehlo.convolution") == 3 * layers + 2 * layers - 1
+
+    new_agent, new_state, metrics = _jit(curl.update)(agent, state, batch, key)
+    assert int(new_agent.step) == 2 and int(new_state.step) == 2
+    assert all(np.isfinite(float(metrics[k])) for k in SAC_LOSS_KEYS + CURL_KEYS)
+    assert not np.array_equal(new_state.w, state.w)
+    assert _trees_equal(new_agent.actor_params["encoder"], new_agent.critic_params["encoder"])
+    assert not _trees_equal(new_state.key_params, state.key_params)
+    # InfoNCE's gradient reaches the encoder, and only the encoder: without it the Q heads end
+    # where they do with it (to rounding: another program), the encoder elsewhere.
+    crop_key, sac_key = jax.random.split(key)
+    views = curl.augment(crop_key, one, joint)[0]
+    sac_only, _, _ = _jit(sac.encode_once_step)(agent, views, sac_key)
+    with_curl, _, _ = _jit(curl.gradient_step)(agent, state, one, key)
+    chex.assert_trees_all_close(
+        with_curl.critic_params["qs"], sac_only.critic_params["qs"], rtol=1e-5, atol=1e-7
+    )
+    gaps = jax.tree.map(
+        lambda a, b: float(jnp.max(jnp.abs(a - b))),
+        curl.query_params(with_curl),
+        curl.query_params(sac_only),
+    )
+    assert max(jax.tree.leaves(gaps)) > 1e-5  # Adam's first step moves each param by ~lr, 3e-4
+
+
+def test_the_joint_update_is_refused_with_a_critic_of_the_true_state():
+    config = dataclasses.replace(CURL_TRAINER.config, asymmetric_critic=True)
+    joint = dataclasses.replace(CURL_CONFIG, update="joint")
+    with pytest.raises(ValueError, match="--curl.update separate"):
+        dataclasses.replace(CURL_TRAINER, config=config, curl_config=joint)
+    with pytest.raises(ValueError, match="'separate' or 'joint'"):
+        curl.CurlConfig(update="fused")
+
+
 # bf16 has 8 significant bits (relative rounding 2**-9); through 2 convs, a dense layer and the
 # LayerNorm the losses of a fixed batch moved by at most 1.1e-3 of their value here (1.2e-4 to
 # 2.1e-3 with the default 64 px encoder): 1% is the bound.

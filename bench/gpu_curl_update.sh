@@ -1,0 +1,28 @@
+#!/usr/bin/env bash
+# Issue 15's pixel learner on one GPU (carry .whl): the card's curl epoch (64 envs x 100 steps,
+# 16 updates of batch 512 per env step) timed and profiled with CURL's two steps, then with the
+# joint step that encodes each view once (CurlConfig.update), in float32 and bfloat16; each
+# epoch's line lands in $OUT/curl_epochs.txt as it is printed. `learn` instead trains the card's
+# command with the joint step, 3 seeds, into $OUT/curl_joint.csv.
+#   bash bench/gpu_curl_update.sh          # about 6 min
+#   bash bench/gpu_curl_update.sh learn    # about 8 min
+source bench/gpu_setup.sh
+epoch() {
+  timeout 170 python3 bench/pixel_epoch.py --pipeline curl --num-envs 64 --epochs D "$@" 2>&1 \
+    | tee -a "$OUT/curl_epochs.txt"
+}
+case "${1:-epochs}" in
+  epochs)
+    epoch --profile /tmp/r/profile
+    epoch --curl-update joint
+    epoch --curl-update joint --compute-dtype bfloat16
+    ;;
+  learn)
+    train_run curl_joint 480 --pipeline curl --num-envs 64 --seeds 3 --curl.update joint \
+      --eval-episodes 0
+    ;;
+  *)
+    echo "usage: bash bench/gpu_curl_update.sh [epochs|learn]" >&2
+    exit 2
+    ;;
+esac
