@@ -4,6 +4,7 @@
 #   bash bench/gpu_robustness.sh random      # the same trained with --randomize default
 #   bash bench/gpu_robustness.sh random-asym # the same with a critic of the true state
 #   bash bench/gpu_robustness.sh ablate      # one-seed runs, each with some of `default`
+#   bash bench/gpu_robustness.sh levers      # one-seed runs, each with a lever against it
 #   bash bench/gpu_robustness.sh check       # MJX physics against MuJoCo's CPU step; Pallas vs
 #                                            # JAX frames (and both vs the CPU), randomised too
 #   bash bench/gpu_robustness.sh throughput  # env steps/s randomised against clean
@@ -85,6 +86,26 @@ case "${1:-}" in
     wait
     stamp "done"
     ;;
+  levers)
+    # What might lift learning under --randomize default: five one-seed runs at once (seed 0,
+    # as `ablate`), each curve into $OUT/lever_<name>.csv.
+    stamp "levers: 5 one-seed runs at once under --randomize default"
+    runs=(
+      "asym --pipeline curl --asymmetric-critic"
+      "jitter --pipeline curl --curl.colour-jitter 0.2"
+      "jitter_asym --pipeline curl --curl.colour-jitter 0.2 --asymmetric-critic"
+      "image_aug --pipeline image-aug"
+      "image_aug_asym --pipeline image-aug --asymmetric-critic"
+    )
+    for spec in "${runs[@]}"; do
+      read -r name flags <<< "$spec"
+      # shellcheck disable=SC2086  # flags: several words on purpose
+      XLA_PYTHON_CLIENT_MEM_FRACTION=0.17 train_run "lever_$name" 480 --num-envs 64 \
+        --episodes 3000 --randomize default $flags --eval-episodes 0 &
+    done
+    wait
+    stamp "done"
+    ;;
   check)
     stamp "physics_check: MJX on this GPU against MuJoCo's CPU step, default and highest precision"
     timeout 150 python3 bench/physics_check.py > /tmp/r/physics_check.log 2>&1
@@ -104,7 +125,7 @@ case "${1:-}" in
     stamp "done"
     ;;
   *)
-    echo "usage: bash bench/gpu_robustness.sh clean|random|random-asym|ablate|check|throughput" >&2
+    echo "usage: bash bench/gpu_robustness.sh clean|random|random-asym|ablate|levers|check|throughput" >&2
     exit 2
     ;;
 esac

@@ -33,8 +33,12 @@ centre-crops whole frames to 56 when acting (`networks.ConvEncoder.crop_size`).
 `CurlConfig.update="joint"` instead encodes each view once per step (`sac.encode_once_step`,
 DrQ-v2's order): InfoNCE on the query view's features is added to the critic loss, so one
 backward pass trains the encoder (with the critic's Adam) and W (with CURL's); the actor reads
-the detached features of before the critic step, and the target both actor and heads read the
-online features of the next frames. 3 forward passes and 1 backward instead of 5 and 2.
+the detached features of before the critic step, and for the target the actor and the target
+heads both read the online features of the next frames. 3 forward passes and 1 backward instead
+of 5 and 2.
+
+`CurlConfig.colour_jitter` shifts each view's colours on its own (SimCLR's colour distortion),
+so that under colour randomisation InfoNCE cannot match views by their shared colours.
 
 The same shift without the contrastive loss (`shift_update`, DrQ's augmentation alone) trains
 the `image-aug` pipeline.
@@ -82,6 +86,12 @@ class CurlConfig:
     """Adam learning rate of the contrastive step over the encoder and W (CURL's encoder_lr)."""
     key_tau: float = 0.05
     """Momentum (EMA) step size of the key encoder (CURL's encoder_tau)."""
+    colour_jitter: float = 0.0
+    """Half-width of a random offset added to each rgb channel of every view (full range 1; one
+    draw per frame, both cameras alike; clipped): SimCLR's colour distortion. Under colour
+    randomisation (`--randomize`) two crops of one frame share its colours while other frames'
+    differ, so InfoNCE can tell frames apart by colour alone; jittering each view on its own
+    takes that cue away. 0: off (CURL's crops alone)."""
     update: Literal["separate", "joint"] = "separate"
     """`separate`: CURL's code, a SAC step then a contrastive Adam step of (encoder, W) on the
     re-encoded query view. `joint`: one step that encodes each view once (`sac.encode_once_step`,
@@ -108,6 +118,10 @@ class CurlConfig:
             raise ValueError(f"{_named('key_tau')} must be in (0, 1], got {self.key_tau}")
         if self.lr <= 0:
             raise ValueError(f"{_named('lr')} must be > 0, got {self.lr}")
+        if not 0.0 <= self.colour_jitter <= 1.0:
+            raise ValueError(
+                f"{_named('colour_jitter')} must be in [0, 1], got {self.colour_jitter}"
+            )
         if self.update not in ("separate", "joint"):
             raise ValueError(
                 f"{_named('update')} must be 'separate' or 'joint', got {self.update!r}"
@@ -228,12 +242,30 @@ def crop_views(
     return {**batch, "obs": obs, "next_obs": next_obs}
 
 
+def colour_jitter(key: jax.Array, frames: jax.Array, amount: float) -> jax.Array:
+    """`(N, ..., H, W, 3)` uint8 frames, each frame's rgb channels shifted by its own
+    U(-amount, amount) of the full range (the axes between N and H alike), rounded and clipped."""
+    shape = frames.shape[:1] + (1,) * (frames.ndim - 2) + frames.shape[-1:]
+    offset = jax.random.uniform(key, shape, minval=-amount, maxval=amount) * 255.0
+    shifted = jnp.round(frames.astype(jnp.float32) + offset)
+    return jnp.clip(shifted, 0.0, 255.0).astype(jnp.uint8)
+
+
 def augment(key: jax.Array, batch: sac.Batch, cfg: CurlConfig) -> tuple[dict[str, Any], jax.Array]:
     """Three independent crops: the query view of `obs` and of `next_obs` (for SAC and InfoNCE)
-    and the key view of `obs`. Returns the cropped batch and the key view `(B, 2, S, S, 3)`."""
+    and the key view of `obs`, each then colour-jittered on its own (`CurlConfig.colour_jitter`).
+    Returns the augmented batch and the key view `(B, 2, S, S, 3)`."""
     k_query, k_next, k_key = jax.random.split(key, 3)
     positive = random_crop(k_key, batch["obs"]["pixels"], cfg.crop_size, cfg.pad)
-    return crop_views(k_query, k_next, batch, cfg.crop_size, cfg.pad), positive
+    views = crop_views(k_query, k_next, batch, cfg.crop_size, cfg.pad)
+    if cfg.colour_jitter > 0:
+        # From a stream of its own: the crops are those of the same key without jitter.
+        k_obs, k_next_obs, k_positive = jax.random.split(jax.random.fold_in(key, 1), 3)
+        positive = colour_jitter(k_positive, positive, cfg.colour_jitter)
+        for name, k in (("obs", k_obs), ("next_obs", k_next_obs)):
+            pixels = colour_jitter(k, views[name]["pixels"], cfg.colour_jitter)
+            views[name] = {**views[name], "pixels": pixels}
+    return views, positive
 
 
 def shift_step(

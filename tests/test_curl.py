@@ -178,6 +178,32 @@ def test_encoder_centre_crops_whole_frames_to_the_training_crop():
     assert whole.shape == (3, CURL_CONFIG.latent_dim)
 
 
+def test_colour_jitter_shifts_each_views_channels_and_keeps_the_crops():
+    frames = jax.random.randint(jax.random.key(50), (B, 2, SIZE, SIZE, 3), 60, 190)
+    frames = frames.astype(jnp.uint8)  # 0.2 of the range is 51 levels: nothing clips
+    batch = {"obs": {"pixels": frames}, "next_obs": {"pixels": 255 - frames}}
+    jitter = dataclasses.replace(CURL_CONFIG, colour_jitter=0.2)
+    augment = _jit(curl.augment, static_argnums=2)
+    key = jax.random.key(51)
+    plain, plain_key = augment(key, batch, CURL_CONFIG)
+    views, key_view = augment(key, batch, jitter)
+    for shifted, base in (
+        (views["obs"]["pixels"], plain["obs"]["pixels"]),
+        (views["next_obs"]["pixels"], plain["next_obs"]["pixels"]),
+        (key_view, plain_key),
+    ):
+        assert shifted.dtype == jnp.uint8
+        gap = np.asarray(shifted, np.int32) - np.asarray(base, np.int32)
+        # One offset per frame and channel, over both cameras and every pixel: the same crops.
+        per_frame = gap[:, :1, :1, :1, :]
+        np.testing.assert_array_equal(gap, np.broadcast_to(per_frame, gap.shape))
+        assert np.abs(per_frame).max() <= 51 and len(np.unique(per_frame[:, 0, 0, 0, 0])) > 1
+    # The views' offsets are their own.
+    assert not np.array_equal(views["obs"]["pixels"] - plain["obs"]["pixels"], key_view - plain_key)
+    with pytest.raises(ValueError, match="colour-jitter"):
+        curl.CurlConfig(colour_jitter=1.5)
+
+
 def test_crop_and_encoder_sizes_are_checked():
     with pytest.raises(ValueError, match="crop_size"):
         dataclasses.replace(CURL_CONFIG, crop_size=20).check_frames(SIZE)
