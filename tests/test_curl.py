@@ -490,6 +490,15 @@ def test_an_asymmetric_run_stores_the_state_its_critic_reads():
         training.TrainConfig(pipeline="state", asymmetric_critic=True)
 
 
+def test_a_joint_jittered_curl_epoch_traces():
+    joint = dataclasses.replace(CURL_CONFIG, update="joint", colour_jitter=0.2)
+    trainer = dataclasses.replace(CURL_TRAINER, curl_config=joint)
+    fresh = jax.eval_shape(trainer.init, jax.random.key(0))
+    after, metrics = jax.eval_shape(trainer.make_epoch(), fresh)
+    assert jax.tree.structure(after) == jax.tree.structure(fresh)
+    assert {"train/critic_loss", "train/curl_loss"} <= set(metrics)
+
+
 def test_contrastive_step_alone_moves_key_encoder_by_tau(agent_and_curl):
     agent, state = agent_and_curl
     frames = _frames(jax.random.key(16))
