@@ -3,6 +3,7 @@
 #   bash bench/gpu_robustness.sh clean       # the card's curl, 3 seeds, then its robustness rows
 #   bash bench/gpu_robustness.sh random      # the same trained with --randomize default
 #   bash bench/gpu_robustness.sh random-asym # the same with a critic of the true state
+#   bash bench/gpu_robustness.sh random-image-asym  # image-aug with it (seeds in turn: 2 calls)
 #   bash bench/gpu_robustness.sh ablate      # one-seed runs, each with some of `default`
 #   bash bench/gpu_robustness.sh levers      # one-seed runs, each with a lever against it
 #   bash bench/gpu_robustness.sh check       # MJX physics against MuJoCo's CPU step; Pallas vs
@@ -36,10 +37,13 @@ robustness_run() {  # name, more train.py flags
   stamp "$name: train.py ${CARD[*]} --seeds 3 $* ${resume[*]}, and bench/robustness.py beside it"
   # Two processes on the GPU: XLA's default share of 75% each would not fit both.
   (
+    copy_as_it_goes "$run/metrics.csv" "$OUT/$name.csv"
+    copier=$!
     XLA_PYTHON_CLIENT_MEM_FRACTION=0.55 timeout 460 python3 train.py "${CARD[@]}" --seeds 3 "$@" \
       "${resume[@]}" --checkpoint-every 5 --eval-episodes 0 --logdir "$run" \
       >> "/tmp/r/$name.log" 2>&1
     status=$?
+    kill "$copier"
     mkdir -p "$run"
     [ -f "$run/metrics.csv" ] && cp "$run/metrics.csv" "$OUT/$name.csv"
     echo "$status" > "$run/train.exit"
@@ -66,6 +70,12 @@ case "${1:-}" in
     LABEL=default-trained-asymmetric robustness_run random_asym --randomize default \
       --asymmetric-critic
     ;;
+  random-image-asym)
+    # The lever that learned (one seed, 99.6% at 3,486 episodes): image-aug, critic of the state.
+    CARD=(--pipeline image-aug --num-envs 64)
+    LABEL=image-aug-default-trained-asymmetric robustness_run random_image_asym \
+      --randomize default --asymmetric-critic
+    ;;
   ablate)
     # Which part slows learning under --randomize default: five one-seed runs at once (seed 0,
     # whose clean curve is seed0 of `clean`), each curve into $OUT/ablate_<name>.csv.
@@ -87,9 +97,10 @@ case "${1:-}" in
     stamp "done"
     ;;
   levers)
-    # What might lift learning under --randomize default: five one-seed runs at once (seed 0,
-    # as `ablate`), each curve into $OUT/lever_<name>.csv.
-    stamp "levers: 5 one-seed runs at once under --randomize default"
+    # What might lift learning under --randomize default: one-seed runs at once (seed 0, as
+    # `ablate`), each curve into $OUT/lever_<name>.csv. image_aug_asym ran alone on 2026-12-23
+    # (its four neighbours were cut before they kept a curve): LEVERS="asym jitter" picks some.
+    stamp "levers: one-seed runs at once under --randomize default: ${LEVERS:-all}"
     runs=(
       "asym --pipeline curl --asymmetric-critic"
       "jitter --pipeline curl --curl.colour-jitter 0.2"
@@ -99,6 +110,7 @@ case "${1:-}" in
     )
     for spec in "${runs[@]}"; do
       read -r name flags <<< "$spec"
+      [ -n "${LEVERS:-}" ] && [[ " $LEVERS " != *" $name "* ]] && continue
       # shellcheck disable=SC2086  # flags: several words on purpose
       XLA_PYTHON_CLIENT_MEM_FRACTION=0.17 train_run "lever_$name" 480 --num-envs 64 \
         --episodes 3000 --randomize default $flags --eval-episodes 0 &
@@ -125,7 +137,7 @@ case "${1:-}" in
     stamp "done"
     ;;
   *)
-    echo "usage: bash bench/gpu_robustness.sh clean|random|random-asym|ablate|levers|check|throughput" >&2
+    echo "usage: bash bench/gpu_robustness.sh clean|random|random-asym|random-image-asym|ablate|levers|check|throughput" >&2
     exit 2
     ;;
 esac

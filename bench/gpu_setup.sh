@@ -22,11 +22,20 @@ keep_log() {  # name [lines]: /tmp/r/NAME.log's last lines, without progress-bar
 
 # train.py stops at its limit's SIGTERM after the epoch in flight and saves it: leave that room
 # (an epoch and a checkpoint) between a limit and the device call's 600 s.
+# A run's curve is copied into $OUT every 20 s as it trains: a device call cut short (by its
+# limit, or the machine taken back) keeps what the run had logged.
+copy_as_it_goes() {  # source file, destination: in the background (kill $! when done)
+  ( while sleep 20; do [ -f "$1" ] && cp "$1" "$2"; done ) &
+}
+
 train_run() {  # name, time limit (s), train.py flags: its CSV and log tail in $OUT
-  local name=$1 limit=$2
+  local name=$1 limit=$2 copier
   shift 2
+  copy_as_it_goes "/tmp/r/$name/metrics.csv" "$OUT/$name.csv"
+  copier=$!
   timeout "$limit" python3 train.py "$@" --checkpoint-every 0 --logdir "/tmp/r/$name" \
     > "/tmp/r/$name.log" 2>&1
+  kill "$copier"
   cp "/tmp/r/$name/metrics.csv" "$OUT/$name.csv"
   keep_log "$name" 8
 }
