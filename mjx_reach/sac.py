@@ -9,6 +9,10 @@ Per gradient step (several per env step, scanned with `jax.lax.scan`):
     temperature: L_alpha = -mean_b log_alpha * sg(log pi(a|s) + target_entropy)
     target:      theta' <- tau * theta + (1 - tau) * theta'
 
+`gradient_step` is that step. `encode_once_step` is the same step for a critic-owned pixel
+encoder with each observation batch encoded once (DrQ-v2's order, and room for an auxiliary loss
+on the features: CURL's joint update).
+
 `terminal` is 1 only at true terminal states; a timeout is not terminal, so the target bootstraps
 through it. Batches may carry a `mask` (1 = use this sample): every mean above is then the
 mask-weighted mean.
