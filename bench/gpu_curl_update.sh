@@ -7,15 +7,17 @@
 #   bash bench/gpu_curl_update.sh          # about 6 min
 #   bash bench/gpu_curl_update.sh learn    # about 8 min
 source bench/gpu_setup.sh
-epoch() {
-  timeout 170 python3 bench/pixel_epoch.py --pipeline curl --num-envs 64 --epochs D "$@" 2>&1 \
-    | tee -a "$OUT/curl_epochs.txt"
+epoch() {  # time limit (s), more pixel_epoch.py flags
+  local limit=$1
+  shift
+  timeout "$limit" python3 bench/pixel_epoch.py --pipeline curl --num-envs 64 --epochs D \
+    --repeats 2 "$@" 2>&1 | tee -a "$OUT/curl_epochs.txt"
 }
 case "${1:-epochs}" in
   epochs)
-    epoch --profile /tmp/r/profile
-    epoch --curl-update joint
-    epoch --curl-update joint --compute-dtype bfloat16
+    epoch 200 --profile /tmp/r/profile
+    epoch 150 --curl-update joint
+    epoch 150 --curl-update joint --compute-dtype bfloat16
     ;;
   learn)
     train_run curl_joint 480 --pipeline curl --num-envs 64 --seeds 3 --curl.update joint \
