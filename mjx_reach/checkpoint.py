@@ -321,9 +321,10 @@ class _AbortedReadLogFilter(logging.Filter):
     read's other reads, collected before `_retire_dead_loop_leftovers` can mark them (during the
     read's own unwinding): their error is the one the CheckpointError reports. A read is known by
     its coroutine's name or, for tasks asyncio names after its own wrappers (`_wrap_awaitable`
-    around a TensorStore future), by an error naming a checkpoint whose read is under way or
-    failed (`read`: recorded before the read starts, since the reports can come before its error
-    is raised, and dropped once it succeeds)."""
+    around a TensorStore future) and for the bare futures such reads await (no coroutine to
+    name), by an error naming a checkpoint whose read is under way or failed (`read`: recorded
+    before the read starts, since the reports can come before its error is raised, and dropped
+    once it succeeds)."""
 
     def __init__(self) -> None:
         super().__init__()
@@ -332,7 +333,11 @@ class _AbortedReadLogFilter(logging.Filter):
     def filter(self, record: logging.LogRecord) -> bool:
         message = record.getMessage()
         leftover = message.startswith(
-            ("Task exception was never retrieved", "Task was destroyed but it is pending")
+            (
+                "Task exception was never retrieved",
+                "Future exception was never retrieved",
+                "Task was destroyed but it is pending",
+            )
         )
         if not leftover:
             return True

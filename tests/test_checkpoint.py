@@ -348,13 +348,20 @@ def test_asyncio_reports_of_a_failed_orbax_read_are_dropped_and_others_kept(capl
             loop.create_task(other()),
             loop.create_task(wrapped_read()),
         ]
+        # A bare future with a read's error (what TensorStore's reads resolve to), and another.
+        for error in (f'OUT_OF_RANGE: reading "{failed}/state/d/1"', "another bug"):
+            future = loop.create_future()
+            future.set_exception(ValueError(error))
+            tasks.append(future)
         loop.run_until_complete(asyncio.sleep(0))
         loop.close()
         with caplog.at_level(logging.ERROR, logger="asyncio"):
-            del tasks
+            del tasks, future
             gc.collect()
     finally:
         asyncio_logger.removeFilter(checkpoint._ABORTED_READ_LOG_FILTER)
         checkpoint._ABORTED_READ_LOG_FILTER.read.discard(failed)
     reports = [r.getMessage() for r in caplog.records if r.name == "asyncio"]
-    assert len(reports) == 1 and "other()" in reports[0], reports
+    assert len(reports) == 2, reports
+    assert "other()" in reports[0] and "Future exception" in reports[1], reports
+    assert "another bug" in caplog.records[-1].getMessage() + str(caplog.records[-1].exc_info)
