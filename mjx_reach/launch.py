@@ -18,8 +18,9 @@ from typing import Any
 import jax
 import numpy as np
 
-from mjx_reach import checkpoint, compilation, evaluation, run_dir, runs, sharding, training
+from mjx_reach import checkpoint, compilation, curl, evaluation, run_dir, runs, sharding, training
 from mjx_reach.cli import TrainArgs, build_configs
+from mjx_reach.pipelines import get_pipeline
 
 Epoch = Callable[[training.TrainState], tuple[training.TrainState, dict[str, jax.Array]]]
 """One jitted epoch of every seed: the state in (donated), the state and (seeds,) metrics out."""
@@ -41,6 +42,17 @@ def build(args: TrainArgs) -> tuple[jax.sharding.Mesh, training.Trainer | None]:
         return mesh, None
     sharding.check_divisible(train_config.num_envs, mesh.size)
     sharding.check_batch_divisible(sac_config.batch_size, mesh.size)
+    if args.curl != curl.CurlConfig() and not get_pipeline(train_config.pipeline).contrastive:
+        changed = [
+            f"--curl.{f.name.replace('_', '-')}"
+            for f in dataclasses.fields(args.curl)
+            if getattr(args.curl, f.name) != getattr(curl.CurlConfig(), f.name)
+        ]
+        raise ValueError(
+            f"{' '.join(changed)} configure the curl pipeline's encoder and contrastive step, "
+            f"which the {train_config.pipeline} pipeline does not have: drop them, or train "
+            "--pipeline curl"
+        )
     trainer = training.Trainer(
         train_config,
         env_config,

@@ -229,6 +229,15 @@ def test_a_nested_config_error_names_the_flag(capsys, monkeypatch):
     assert "--curl.pad (CurlConfig.pad) must be >= 0, got -1" in capsys.readouterr().err
 
 
+def test_curl_flags_on_a_pipeline_without_curl_are_refused(capsys, tmp_path):
+    logdir = tmp_path / "run"
+    code, _, err = cli(
+        capsys, "--pipeline", "image-aug", "--curl.colour-jitter", "0.2", "--logdir", logdir
+    )
+    assert_user_error(code, err, "--curl.colour-jitter", "image-aug pipeline does not have")
+    assert not logdir.exists()
+
+
 # --- train: run directories ----------------------------------------------------------------------
 
 
