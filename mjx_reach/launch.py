@@ -42,11 +42,12 @@ def build(args: TrainArgs) -> tuple[jax.sharding.Mesh, training.Trainer | None]:
         return mesh, None
     sharding.check_divisible(train_config.num_envs, mesh.size)
     sharding.check_batch_divisible(sac_config.batch_size, mesh.size)
-    if args.curl != curl.CurlConfig() and not get_pipeline(train_config.pipeline).contrastive:
+    default_curl = curl.CurlConfig()
+    if args.curl != default_curl and not get_pipeline(train_config.pipeline).contrastive:
         changed = [
             f"--curl.{f.name.replace('_', '-')}"
             for f in dataclasses.fields(args.curl)
-            if getattr(args.curl, f.name) != getattr(curl.CurlConfig(), f.name)
+            if getattr(args.curl, f.name) != getattr(default_curl, f.name)
         ]
         raise ValueError(
             f"{' '.join(changed)} configure the curl pipeline's encoder and contrastive step, "
