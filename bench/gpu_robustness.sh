@@ -25,22 +25,26 @@ EPISODES=${EPISODES:-1000}
 stamp() { echo "$(date +%T) $*" | tee -a "$OUT/logs.txt"; }
 
 robustness_run() {  # name, more train.py flags
-  local name=$1 run=/tmp/r/$1 resume=()
-  shift
-  # A run the last call cut short (this machine still warm) goes on from its checkpoint.
+  local name=$1 run=/tmp/r/$1 flags=("${CARD[@]}" --seeds 3 "${@:2}")
+  # A run the last call cut short (this machine still warm) goes on from its checkpoint, with
+  # the config it was saved with: --resume takes --episodes but refuses the config's flags.
   if [ "$(cat "$run/train.exit" 2>/dev/null)" = 124 ] && [ -d "$run/checkpoints" ]; then
-    resume=(--resume)
+    flags=(--resume)
+    while [ $# -gt 1 ]; do
+      [ "$2" = --episodes ] && flags+=(--episodes "$3")
+      shift
+    done
     rm -f "$run/train.exit"
   else
     rm -rf "$run"
   fi
-  stamp "$name: train.py ${CARD[*]} --seeds 3 $* ${resume[*]}, and bench/robustness.py beside it"
+  stamp "$name: train.py ${flags[*]}, and bench/robustness.py beside it"
   # Two processes on the GPU: XLA's default share of 75% each would not fit both.
   (
     copy_as_it_goes "$run/metrics.csv" "$OUT/$name.csv"
     copier=$!
-    XLA_PYTHON_CLIENT_MEM_FRACTION=0.55 timeout 460 python3 train.py "${CARD[@]}" --seeds 3 "$@" \
-      "${resume[@]}" --checkpoint-every 5 --eval-episodes 0 --logdir "$run" \
+    XLA_PYTHON_CLIENT_MEM_FRACTION=0.55 timeout 460 python3 train.py "${flags[@]}" \
+      --checkpoint-every 5 --eval-episodes 0 --logdir "$run" \
       >> "/tmp/r/$name.log" 2>&1
     status=$?
     kill "$copier"
@@ -71,10 +75,11 @@ case "${1:-}" in
       --asymmetric-critic
     ;;
   random-image-asym)
-    # The lever that learned (one seed, 99.6% at 3,486 episodes): image-aug, critic of the state.
+    # The lever that learned (one seed: 95% at 2,558 episodes, 99.6% at 3,486): image-aug with a
+    # critic of the state, to 3,000 episodes (train.py's 2,000 would stop short of 95%).
     CARD=(--pipeline image-aug --num-envs 64)
     LABEL=image-aug-default-trained-asymmetric robustness_run random_image_asym \
-      --randomize default --asymmetric-critic
+      --randomize default --asymmetric-critic --episodes 3000
     ;;
   ablate)
     # Which part slows learning under --randomize default: five one-seed runs at once (seed 0,
