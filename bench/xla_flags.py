@@ -35,6 +35,9 @@ VARIANTS = {
     "CONDITIONAL,WHILE --xla_gpu_graph_min_graph_size=1",
     "no-graphs": "--xla_gpu_enable_command_buffer=",
     "triton-gemm": "--xla_gpu_triton_gemm_any=true",
+    # No timing of candidate GEMM and conv kernels at compile time (a cold compile's share of
+    # the first epoch), at the cost of the heuristics' picks.
+    "autotune-0": "--xla_gpu_autotune_level=0",
     # Bitwise-reproducible GPU programs (no atomics in reductions and scatters, no autotuning):
     # name it twice (`--variants deterministic deterministic`) to see its fingerprints agree.
     "deterministic": "--xla_gpu_deterministic_ops=true",
@@ -43,7 +46,14 @@ VARIANTS = {
     # CPU only: what platform.py sets, turned back on (a check that variants reach XLA).
     "cpu-emitters": "--xla_cpu_use_fusion_emitters=true",
 }
-GPU_VARIANTS = ("base", "while-graphs", "no-graphs", "triton-gemm", "while-graphs+triton")
+GPU_VARIANTS = (
+    "base",
+    "while-graphs",
+    "no-graphs",
+    "triton-gemm",
+    "autotune-0",
+    "while-graphs+triton",
+)
 
 
 def child(args: argparse.Namespace) -> None:
