@@ -8,6 +8,8 @@ and wider.
 
 A run is a `train.py` run directory (or its `checkpoints/` folder), `LABEL=DIR` to name its
 column (default: `clean-trained`, or the preset it was trained with, e.g. `default-trained`).
+Runs given one label are the seeds of one column (one-seed runs trained side by side, each its
+own process, as `bench/gpu_robustness.sh` does): they must have been trained with the same ranges.
 The conditions (`conditions()`): `clean`; each part of `randomize.GROUPS` alone at the `default`
 preset's ranges (the distractor, which `default` leaves out, at the `distractor` preset's), and
 the same at `--wide` (1.5) times them; `all` (the `default` preset) at 1x and `--wide`. Every
@@ -134,6 +136,11 @@ class Run:
         return dataclasses.replace(self.trainer, env_config=env_config)
 
 
+def _key(run: Run) -> str:
+    """A run's `path` in its records."""
+    return str(run.directory.absolute())
+
+
 def run_directory(spec: str) -> tuple[str | None, Path]:
     """(label or None, run directory) of a `[LABEL=]DIR` argument."""
     label, _, path = spec.rpartition("=")
@@ -215,7 +222,7 @@ def training_record(run: Run) -> dict[str, Any] | None:
     return {
         "record": "training",
         "run": run.label,
-        "path": str(run.directory.absolute()),
+        "path": _key(run),
         "trained": dataclasses.asdict(run.trainer.env_config.randomize),
         "episodes_to_95": to_target,
         "episodes": counts[-1].tolist(),
@@ -225,9 +232,25 @@ def training_record(run: Run) -> dict[str, Any] | None:
 
 
 def done_pairs(path: Path) -> set[tuple[str, str]]:
-    """(run, condition) pairs already in the JSON lines file `path` (condition `training`: the
-    run's training record)."""
-    return {(r["run"], r.get("condition", "training")) for r in read_records([path])}
+    """(run directory, condition) pairs already in the JSON lines file `path` (condition
+    `training`: the run's training record)."""
+    return {(r["path"], r.get("condition", "training")) for r in read_records([path])}
+
+
+def check_labels(loaded: Sequence[Run]) -> None:
+    """ValueError unless the runs that share a label (the seeds of one column) are distinct and
+    were trained with the same ranges."""
+    by_label: dict[str, list[Run]] = {}
+    for run in loaded:
+        by_label.setdefault(run.label, []).append(run)
+    for label, group in by_label.items():
+        if len({run.directory.absolute() for run in group}) < len(group):
+            raise ValueError(f"{label}: the same run directory is named twice")
+        if len({run.trainer.env_config.randomize for run in group}) > 1:
+            raise ValueError(
+                f"{label}: its runs were trained with different ranges, so they are not seeds "
+                "of one column: name them LABEL=DIR with labels of their own"
+            )
 
 
 def read_records(paths: Iterable[Path]) -> list[dict[str, Any]]:
@@ -260,32 +283,30 @@ def evaluate_runs(
     device = jax.devices()[0].device_kind
     with concurrent.futures.ThreadPoolExecutor(max_workers=threads) as pool:
         loaded = [load_run(spec, wait_s) for spec in specs]
-        labels = [run.label for run in loaded]
-        if len(set(labels)) < len(labels):
-            raise ValueError(f"two runs share a label ({labels}): name them LABEL=DIR")
+        check_labels(loaded)
         # One program per distinct env, compiled ahead from the shapes, in the table's order.
         programs: dict[training.Trainer, concurrent.futures.Future] = {}
         shapes = {}
         for condition in chosen:
             for run in loaded:
                 trainer = run.under(condition)
-                if (run.label, condition.name) in done or trainer in programs:
+                if (_key(run), condition.name) in done or trainer in programs:
                     continue
-                if run.label not in shapes:
-                    shapes[run.label] = abstract_agents(run.trainer)
+                if run.directory not in shapes:
+                    shapes[run.directory] = abstract_agents(run.trainer)
                 programs[trainer] = pool.submit(
-                    compile_program, trainer, shapes[run.label], episodes, seed
+                    compile_program, trainer, shapes[run.directory], episodes, seed
                 )
         print(f"robustness: compiling {len(programs)} programs ({threads} at a time)", flush=True)
         for run in loaded:
-            todo = [c for c in chosen if (run.label, c.name) not in done]
+            todo = [c for c in chosen if (_key(run), c.name) not in done]
             if wait_s is not None:
                 _wait_for(run.directory / EXIT_FILE, run.directory, wait_s, EXIT_FILE)
                 status = (run.directory / EXIT_FILE).read_text().strip()
                 if status != "0":
                     raise RuntimeError(f"{run.directory}: train.py exited with status {status}")
             record = training_record(run)
-            if record is not None and (run.label, "training") not in done:
+            if record is not None and (_key(run), "training") not in done:
                 append(out, record)
             if not todo:
                 continue
@@ -306,7 +327,7 @@ def evaluate_runs(
                 record = {
                     "record": "eval",
                     "run": run.label,
-                    "path": str(run.directory.absolute()),
+                    "path": _key(run),
                     "trained": dataclasses.asdict(run.trainer.env_config.randomize),
                     "condition": condition.name,
                     "part": condition.part,
@@ -355,10 +376,11 @@ def report(records: Sequence[dict[str, Any]]) -> str:
     """The Markdown table of the records: a row per condition, a column per run (mean and
     min-max over its seeds; * where the condition is inside the run's training ranges), the
     training curves' episodes to 95%, and issue 18's targets."""
-    evals = [r for r in records if r["record"] == "eval"]
+    evals = _seeds_by_label([r for r in records if r["record"] == "eval"], "success_rate")
     labels = list(dict.fromkeys(r["run"] for r in records))
     trained = {r["run"]: RandomizeConfig(**r["trained"]) for r in records}
-    curves = {r["run"]: r for r in records if r["record"] == "training"}
+    runs_trained = [r for r in records if r["record"] == "training"]
+    curves = {r["run"]: r for r in _seeds_by_label(runs_trained, "episodes_to_95")}
     order = {(c.part, c.scale): i for i, c in enumerate(conditions())}
     rows = sorted(
         {(r["part"], r["scale"]) for r in evals}, key=lambda row: (order.get(row, len(order)), row)
@@ -388,6 +410,19 @@ def report(records: Sequence[dict[str, Any]]) -> str:
     if devices:
         lines.append(f"Evaluated on {', '.join(devices)}.")
     return "\n".join(lines).rstrip() + "\n"
+
+
+def _seeds_by_label(records: Sequence[dict[str, Any]], field: str) -> list[dict[str, Any]]:
+    """The records of one label (and condition) as one, their per-seed `field` lists joined in
+    the records' order: the runs that share a label are the seeds of one column."""
+    merged: dict[tuple[str, str], dict[str, Any]] = {}
+    for r in records:
+        key = (r["run"], r.get("condition", "training"))
+        if key in merged:
+            merged[key] = {**merged[key], field: merged[key][field] + r[field]}
+        else:
+            merged[key] = r
+    return list(merged.values())
 
 
 def _targets(labels, evals, trained, curves) -> list[str]:

@@ -193,6 +193,38 @@ def test_a_second_call_skips_what_is_done(evaluated, saved_runs):
     assert out.read_text() == before
 
 
+def test_runs_that_share_a_label_are_the_seeds_of_one_column(evaluated):
+    out, _ = evaluated
+    records = robustness.read_records([out])
+    twin = [
+        {
+            **r,
+            "path": r["path"] + "-twin",
+            "success_rate": [0.0] * len(r.get("success_rate", ())),
+            "episodes_to_95": [3000] * len(r.get("episodes_to_95", ())),
+        }
+        for r in records
+        if r["run"] == "clean-trained"
+    ]
+    table = robustness.report(records + twin)
+    clean = next(
+        r for r in records if r["run"] == "clean-trained" and r.get("condition") == "clean"
+    )
+    rates = 100 * np.asarray(clean["success_rate"] + [0.0, 0.0])
+    assert f"| clean | 1x | {rates.mean():.1f}% ({rates.min():.1f}-{rates.max():.1f}) *" in table
+    assert "2,100 (1,200-3,000; 4/4 seeds)" in table  # both runs' two seeds in one column
+    assert "against clean-trained's 2,100" in table
+
+
+def test_runs_of_one_label_must_be_distinct_and_trained_alike(saved_runs):
+    clean, random = (robustness.load_run(f"x={saved_runs[k]}") for k in ("clean", "random"))
+    with pytest.raises(ValueError, match="different ranges"):
+        robustness.check_labels([clean, random])
+    with pytest.raises(ValueError, match="named twice"):
+        robustness.check_labels([clean, clean])
+    robustness.check_labels([clean, robustness.load_run(f"y={saved_runs['random']}")])
+
+
 def test_each_condition_randomises_its_env_and_only_that(saved_runs):
     run = robustness.load_run(f"mine={saved_runs['random']}")
     assert run.label == "mine" and run.trainer.env_config.randomize == PRESETS["default"]
