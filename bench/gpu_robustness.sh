@@ -3,7 +3,7 @@
 #   bash bench/gpu_robustness.sh clean       # the card's curl, 3 seeds, then its robustness rows
 #   bash bench/gpu_robustness.sh random      # the same trained with --randomize default
 #   bash bench/gpu_robustness.sh random-asym # the same with a critic of the true state
-#   bash bench/gpu_robustness.sh random-image-asym  # image-aug with it (seeds in turn: 2 calls)
+#   bash bench/gpu_robustness.sh random-image-asym  # image-aug with it (3 one-seed runs at once)
 #   bash bench/gpu_robustness.sh ablate      # one-seed runs, each with some of `default`
 #   bash bench/gpu_robustness.sh levers      # one-seed runs, each with a lever against it
 #   bash bench/gpu_robustness.sh check       # MJX physics against MuJoCo's CPU step; Pallas vs
@@ -63,6 +63,52 @@ robustness_run() {  # name, more train.py flags
   keep_log "${name}_eval" 70
 }
 
+train_seed() {  # run directory, seed, train.py flags: one seed, its exit status in train.exit
+  local run=$1 seed=$2 flags=("${@:3}" --seed "$2") copier
+  shift 2
+  # Cut short by the last call (this machine still warm): on from its checkpoint, as above.
+  if [ "$(cat "$run/train.exit" 2>/dev/null)" = 124 ] && [ -d "$run/checkpoints" ]; then
+    flags=(--resume)
+    while [ $# -gt 1 ]; do
+      [ "$1" = --episodes ] && flags+=(--episodes "$2")
+      shift
+    done
+    rm -f "$run/train.exit"
+  else
+    rm -rf "$run"
+  fi
+  copy_as_it_goes "$run/metrics.csv" "$OUT/$(basename "$run").csv"
+  copier=$!
+  XLA_PYTHON_CLIENT_MEM_FRACTION=0.2 timeout 480 python3 train.py "${flags[@]}" \
+    --checkpoint-every 5 --eval-episodes 0 --logdir "$run" >> "$run.log" 2>&1
+  local status=$?
+  kill "$copier"
+  mkdir -p "$run"
+  [ -f "$run/metrics.csv" ] && cp "$run/metrics.csv" "$OUT/$(basename "$run").csv"
+  echo "$status" > "$run/train.exit"
+  stamp "$(basename "$run"): train.py exited with status $status"
+}
+
+robustness_side_by_side() {  # name, train.py flags: seeds 0-2 as 3 one-seed runs at once
+  # A frame learner's --seeds 3 runs its seeds one after another (docs/PERFORMANCE.md), and
+  # one-seed runs side by side share the card better; bench/robustness.py scores the three as
+  # the seeds of one column (runs given one label).
+  local name=$1 specs=() k
+  shift
+  stamp "$name: 3 one-seed runs at once, train.py ${CARD[*]} $*, and bench/robustness.py"
+  for k in 0 1 2; do
+    train_seed "/tmp/r/${name}_s$k" "$k" "${CARD[@]}" "$@" &
+    specs+=("${LABEL:-$name}=/tmp/r/${name}_s$k")
+  done
+  XLA_PYTHON_CLIENT_MEM_FRACTION=0.3 timeout 570 python3 bench/robustness.py "${specs[@]}" \
+    --wait 540 --episodes "$EPISODES" --compile-threads 6 --out "$OUT/robustness_$name.jsonl" \
+    --markdown "$OUT/robustness_$name.md" > "/tmp/r/${name}_eval.log" 2>&1
+  stamp "$name: bench/robustness.py exited with status $?"
+  wait
+  for k in 0 1 2; do keep_log "${name}_s$k" 6; done
+  keep_log "${name}_eval" 70
+}
+
 case "${1:-}" in
   clean)
     robustness_run clean
@@ -78,7 +124,7 @@ case "${1:-}" in
     # The lever that learned (one seed: 95% at 2,558 episodes, 99.6% at 3,486): image-aug with a
     # critic of the state, to 3,000 episodes (train.py's 2,000 would stop short of 95%).
     CARD=(--pipeline image-aug --num-envs 64)
-    LABEL=image-aug-default-trained-asymmetric robustness_run random_image_asym \
+    LABEL=image-aug-default-trained-asymmetric robustness_side_by_side random_image_asym \
       --randomize default --asymmetric-critic --episodes 3000
     ;;
   ablate)

@@ -131,9 +131,12 @@ class Run:
         return checkpoint.checkpoint_dir(self.directory)
 
     def under(self, condition: Condition) -> training.Trainer:
-        """The run's trainer, its env's frames randomised as `condition` asks."""
+        """The run's trainer, its env's frames randomised as `condition` asks, and its training
+        seed (which the greedy program does not read: its episodes come from `--seed`) set to
+        0, so one-seed runs of one command share each program."""
         env_config = dataclasses.replace(self.trainer.env_config, randomize=condition.ranges)
-        return dataclasses.replace(self.trainer, env_config=env_config)
+        config = dataclasses.replace(self.trainer.config, seed=0)
+        return dataclasses.replace(self.trainer, config=config, env_config=env_config)
 
 
 def _key(run: Run) -> str:

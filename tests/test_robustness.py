@@ -223,6 +223,11 @@ def test_runs_of_one_label_must_be_distinct_and_trained_alike(saved_runs):
     with pytest.raises(ValueError, match="named twice"):
         robustness.check_labels([clean, clean])
     robustness.check_labels([clean, robustness.load_run(f"y={saved_runs['random']}")])
+    # Seed 9's one-seed run of the same command evaluates with clean's programs.
+    other = dataclasses.replace(clean.trainer.config, seed=9)
+    twin = robustness.Run("x", Path("twin"), dataclasses.replace(clean.trainer, config=other))
+    condition = robustness.conditions()[1]
+    assert twin.under(condition) == clean.under(condition)
 
 
 def test_each_condition_randomises_its_env_and_only_that(saved_runs):
