@@ -417,9 +417,11 @@ def report(records: Sequence[dict[str, Any]]) -> str:
 
 def _seeds_by_label(records: Sequence[dict[str, Any]], field: str) -> list[dict[str, Any]]:
     """The records of one label (and condition) as one, their per-seed `field` lists joined in
-    the records' order: the runs that share a label are the seeds of one column."""
+    the records' order: the runs that share a label are the seeds of one column. A run
+    directory's record given twice (files that overlap) counts once, its last."""
+    latest = {(r["path"], r["run"], r.get("condition", "training")): r for r in records}
     merged: dict[tuple[str, str], dict[str, Any]] = {}
-    for r in records:
+    for r in latest.values():
         key = (r["run"], r.get("condition", "training"))
         if key in merged:
             merged[key] = {**merged[key], field: merged[key][field] + r[field]}

@@ -206,7 +206,7 @@ def test_runs_that_share_a_label_are_the_seeds_of_one_column(evaluated):
         for r in records
         if r["run"] == "clean-trained"
     ]
-    table = robustness.report(records + twin)
+    table = robustness.report(records + twin + twin)  # twin's lines twice: counted once
     clean = next(
         r for r in records if r["run"] == "clean-trained" and r.get("condition") == "clean"
     )
