@@ -7,6 +7,12 @@
 # From the repo root on the GPU machine, with .whl carried (README "Versions"; built by
 # `../shared/device/wheels.sh tyro docstring-parser typeguard tqdm glfw pyopengl absl-py
 # mujoco-studio tensorboardX filelock`):   bash bench/gpu_compile_cache.sh [state|curl|all]
+#
+# `batch` instead trades updates for batch size in the state run at the same samples per update
+# step's worth of data (batch x updates per env step = 32,768): 512 x 64 (the recipe), 1,024 x 32,
+# 2,048 x 16 and 4,096 x 8, seeds 0 and 1 each (seed 1's run loads seed 0's programs from the
+# cache, so it is the warm-cache figure). Where a small learner's step is bound by kernel
+# launches, a larger batch costs little more per update, and fewer updates cut learning time.
 source bench/gpu_setup.sh
 # Kept across device calls on a warm machine: runs/ is ignored by git, so it stays there.
 export MJX_REACH_COMPILE_CACHE=$PWD/runs/compile_cache
@@ -15,6 +21,25 @@ which=${1:-all}
 
 STATE=(--num-envs 64 --episodes 3000 --updates-per-step 64 --checkpoint-every 0)
 CURL=(--pipeline curl --num-envs 64 --checkpoint-every 0)
+if [ "$which" = batch ]; then
+  # Eight curves: more files than a device call brings back, so they travel as one archive,
+  # rewritten after each run (a call cut short keeps the runs that finished).
+  mkdir -p /tmp/r/batch
+  for spec in "512 64" "1024 32" "2048 16" "4096 8"; do
+    read -r batch updates <<< "$spec"
+    for seed in 0 1; do
+      name=state_b${batch}_u${updates}_s$seed
+      timed "$name" 120 --num-envs 64 --episodes 3000 --batch-size "$batch" \
+        --updates-per-step "$updates" --seed "$seed" --checkpoint-every 0 --eval-episodes 0 \
+        --logdir "/tmp/r/$name"
+      mv "$OUT/$name.csv" /tmp/r/batch/ 2>/dev/null
+      cp "$OUT/times.txt" /tmp/r/batch/
+      tar czf "$OUT/state_batch.tgz" -C /tmp/r/batch .
+    done
+  done
+  python3 bench/time_to_success.py /tmp/r/batch | tee -a "$OUT/logs.txt"
+  exit
+fi
 if [ "$which" != curl ]; then
   timed state_cold 150 "${STATE[@]}" --logdir /tmp/r/state_cold
   timed state_warm 150 "${STATE[@]}" --logdir /tmp/r/state_warm
