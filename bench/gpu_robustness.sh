@@ -18,9 +18,13 @@
 # robustness_<name>.md and logs.txt (log tails). Then, on this side:
 #   python bench/robustness.py --report runs/gpu/robustness_clean.jsonl runs/gpu/robustness_random.jsonl
 # Needs the project's wheels in .whl/ (bench/gpu_setup.sh). EPISODES: per seed and condition.
+# TRAIN_LIMIT and EVAL_LIMIT: random-image-asym's time limits, for a call with less time left.
 source bench/gpu_setup.sh
 CARD=(--pipeline curl --num-envs 64)  # the card's command
 EPISODES=${EPISODES:-1000}
+# random-image-asym's limits (s): its runs', and its scoring's (which waits for them).
+TRAIN_LIMIT=${TRAIN_LIMIT:-480}
+EVAL_LIMIT=${EVAL_LIMIT:-570}
 
 stamp() { echo "$(date +%T) $*" | tee -a "$OUT/logs.txt"; }
 
@@ -79,7 +83,7 @@ train_seed() {  # run directory, seed, train.py flags: one seed, its exit status
   fi
   copy_as_it_goes "$run/metrics.csv" "$OUT/$(basename "$run").csv"
   copier=$!
-  XLA_PYTHON_CLIENT_MEM_FRACTION=0.2 timeout 480 python3 train.py "${flags[@]}" \
+  XLA_PYTHON_CLIENT_MEM_FRACTION=0.2 timeout "$TRAIN_LIMIT" python3 train.py "${flags[@]}" \
     --checkpoint-every 5 --eval-episodes 0 --logdir "$run" >> "$run.log" 2>&1
   local status=$?
   kill "$copier"
@@ -100,8 +104,9 @@ robustness_side_by_side() {  # name, train.py flags: seeds 0-2 as 3 one-seed run
     train_seed "/tmp/r/${name}_s$k" "$k" "${CARD[@]}" "$@" &
     specs+=("${LABEL:-$name}=/tmp/r/${name}_s$k")
   done
-  XLA_PYTHON_CLIENT_MEM_FRACTION=0.3 timeout 570 python3 bench/robustness.py "${specs[@]}" \
-    --wait 540 --episodes "$EPISODES" --compile-threads 6 --out "$OUT/robustness_$name.jsonl" \
+  XLA_PYTHON_CLIENT_MEM_FRACTION=0.3 timeout "$EVAL_LIMIT" python3 bench/robustness.py \
+    "${specs[@]}" --wait $((EVAL_LIMIT - 30)) --episodes "$EPISODES" --compile-threads 6 \
+    --out "$OUT/robustness_$name.jsonl" \
     --markdown "$OUT/robustness_$name.md" > "/tmp/r/${name}_eval.log" 2>&1
   stamp "$name: bench/robustness.py exited with status $?"
   wait
