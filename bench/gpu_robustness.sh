@@ -28,35 +28,51 @@ EVAL_LIMIT=${EVAL_LIMIT:-570}
 
 stamp() { echo "$(date +%T) $*" | tee -a "$OUT/logs.txt"; }
 
-robustness_run() {  # name, more train.py flags
-  local name=$1 run=/tmp/r/$1 flags=("${CARD[@]}" --seeds 3 "${@:2}")
+run_flags() {  # run directory, train.py flags: RUN_FLAGS, to start the run or to resume it
   # A run the last call cut short (this machine still warm) goes on from its checkpoint, with
   # the config it was saved with: --resume takes --episodes but refuses the config's flags.
+  # Called before bench/robustness.py starts, which would read a stale train.exit.
+  local run=$1
+  shift
+  RUN_FLAGS=("$@")
   if [ "$(cat "$run/train.exit" 2>/dev/null)" = 124 ] && [ -d "$run/checkpoints" ]; then
-    flags=(--resume)
+    RUN_FLAGS=(--resume)
     while [ $# -gt 1 ]; do
-      [ "$2" = --episodes ] && flags+=(--episodes "$3")
+      [ "$1" = --episodes ] && RUN_FLAGS+=(--episodes "$2")
       shift
     done
     rm -f "$run/train.exit"
   else
     rm -rf "$run"
   fi
-  stamp "$name: train.py ${flags[*]}, and bench/robustness.py beside it"
+}
+
+train_for_scoring() {  # run directory, GPU memory share, time limit (s), train.py flags
+  # Beside bench/robustness.py (--wait), which reads its exit status in train.exit; its curve
+  # into $OUT as it goes.
+  local run=$1 share=$2 limit=$3 name flags status copier
+  shift 3
+  name=$(basename "$run")
+  flags=("$@")
+  stamp "$name: train.py ${flags[*]}"
+  copy_as_it_goes "$run/metrics.csv" "$OUT/$name.csv"
+  copier=$!
+  XLA_PYTHON_CLIENT_MEM_FRACTION=$share timeout "$limit" python3 train.py "${flags[@]}" \
+    --checkpoint-every 5 --eval-episodes 0 --logdir "$run" >> "$run.log" 2>&1
+  status=$?
+  kill "$copier"
+  mkdir -p "$run"
+  [ -f "$run/metrics.csv" ] && cp "$run/metrics.csv" "$OUT/$name.csv"
+  echo "$status" > "$run/train.exit"
+  stamp "$name: train.py exited with status $status"
+}
+
+robustness_run() {  # name, more train.py flags
+  local name=$1 run=/tmp/r/$1
+  shift
   # Two processes on the GPU: XLA's default share of 75% each would not fit both.
-  (
-    copy_as_it_goes "$run/metrics.csv" "$OUT/$name.csv"
-    copier=$!
-    XLA_PYTHON_CLIENT_MEM_FRACTION=0.55 timeout 460 python3 train.py "${flags[@]}" \
-      --checkpoint-every 5 --eval-episodes 0 --logdir "$run" \
-      >> "/tmp/r/$name.log" 2>&1
-    status=$?
-    kill "$copier"
-    mkdir -p "$run"
-    [ -f "$run/metrics.csv" ] && cp "$run/metrics.csv" "$OUT/$name.csv"
-    echo "$status" > "$run/train.exit"
-    stamp "$name: train.py exited with status $status"
-  ) &
+  run_flags "$run" "${CARD[@]}" --seeds 3 "$@"
+  train_for_scoring "$run" 0.55 460 "${RUN_FLAGS[@]}" &
   # Its column's name: LABEL if set, else the ranges it was trained with (bench/robustness.py).
   XLA_PYTHON_CLIENT_MEM_FRACTION=0.35 timeout 555 python3 bench/robustness.py "${LABEL:+$LABEL=}$run" \
     --wait 520 --episodes "$EPISODES" --compile-threads 6 --out "$OUT/robustness_$name.jsonl" \
@@ -67,32 +83,6 @@ robustness_run() {  # name, more train.py flags
   keep_log "${name}_eval" 70
 }
 
-train_seed() {  # run directory, seed, train.py flags: one seed, its exit status in train.exit
-  local run=$1 seed=$2 flags=("${@:3}" --seed "$2") copier
-  shift 2
-  # Cut short by the last call (this machine still warm): on from its checkpoint, as above.
-  if [ "$(cat "$run/train.exit" 2>/dev/null)" = 124 ] && [ -d "$run/checkpoints" ]; then
-    flags=(--resume)
-    while [ $# -gt 1 ]; do
-      [ "$1" = --episodes ] && flags+=(--episodes "$2")
-      shift
-    done
-    rm -f "$run/train.exit"
-  else
-    rm -rf "$run"
-  fi
-  copy_as_it_goes "$run/metrics.csv" "$OUT/$(basename "$run").csv"
-  copier=$!
-  XLA_PYTHON_CLIENT_MEM_FRACTION=0.2 timeout "$TRAIN_LIMIT" python3 train.py "${flags[@]}" \
-    --checkpoint-every 5 --eval-episodes 0 --logdir "$run" >> "$run.log" 2>&1
-  local status=$?
-  kill "$copier"
-  mkdir -p "$run"
-  [ -f "$run/metrics.csv" ] && cp "$run/metrics.csv" "$OUT/$(basename "$run").csv"
-  echo "$status" > "$run/train.exit"
-  stamp "$(basename "$run"): train.py exited with status $status"
-}
-
 robustness_side_by_side() {  # name, train.py flags: seeds 0-2 as 3 one-seed runs at once
   # A frame learner's --seeds 3 runs its seeds one after another (docs/PERFORMANCE.md), and
   # one-seed runs side by side share the card better; bench/robustness.py scores the three as
@@ -101,7 +91,8 @@ robustness_side_by_side() {  # name, train.py flags: seeds 0-2 as 3 one-seed run
   shift
   stamp "$name: 3 one-seed runs at once, train.py ${CARD[*]} $*, and bench/robustness.py"
   for k in 0 1 2; do
-    train_seed "/tmp/r/${name}_s$k" "$k" "${CARD[@]}" "$@" &
+    run_flags "/tmp/r/${name}_s$k" "${CARD[@]}" "$@" --seed "$k"
+    train_for_scoring "/tmp/r/${name}_s$k" 0.2 "$TRAIN_LIMIT" "${RUN_FLAGS[@]}" &
     specs+=("${LABEL:-$name}=/tmp/r/${name}_s$k")
   done
   XLA_PYTHON_CLIENT_MEM_FRACTION=0.3 timeout "$EVAL_LIMIT" python3 bench/robustness.py \
