@@ -8,8 +8,8 @@
 # `../shared/device/wheels.sh tyro docstring-parser typeguard tqdm glfw pyopengl absl-py
 # mujoco-studio tensorboardX filelock`):   bash bench/gpu_compile_cache.sh [state|curl|all]
 #
-# `batch` instead trades updates for batch size in the state run at the same samples per update
-# step's worth of data (batch x updates per env step = 32,768): 512 x 64 (the recipe), 1,024 x 32,
+# `batch` instead trades updates for batch size in the state run, drawing the same samples per
+# env step (batch x updates = 32,768): 512 x 64 (the recipe), 1,024 x 32,
 # 2,048 x 16 and 4,096 x 8, seeds 0 and 1 each (seed 1's run loads seed 0's programs from the
 # cache, so it is the warm-cache figure). Where a small learner's step is bound by kernel
 # launches, a larger batch costs little more per update, and fewer updates cut learning time.
