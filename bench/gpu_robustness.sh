@@ -18,7 +18,8 @@
 # robustness_<name>.md and logs.txt (log tails). Then, on this side:
 #   python bench/robustness.py --report runs/gpu/robustness_clean.jsonl runs/gpu/robustness_random.jsonl
 # Needs the project's wheels in .whl/ (bench/gpu_setup.sh). EPISODES: per seed and condition.
-# TRAIN_LIMIT and EVAL_LIMIT: random-image-asym's time limits, for a call with less time left.
+# TRAIN_LIMIT and EVAL_LIMIT: random-image-asym's time limits, for a call with less time left;
+# TRAIN_EPISODES its episodes per seed (default 3000).
 source bench/gpu_setup.sh
 CARD=(--pipeline curl --num-envs 64)  # the card's command
 EPISODES=${EPISODES:-1000}
@@ -118,10 +119,11 @@ case "${1:-}" in
     ;;
   random-image-asym)
     # The lever that learned (one seed: 95% at 2,558 episodes, 99.6% at 3,486): image-aug with a
-    # critic of the state, to 3,000 episodes (train.py's 2,000 would stop short of 95%).
+    # critic of the state, to TRAIN_EPISODES (train.py's 2,000 would stop short of 95%; at
+    # 3,000, on 2026-12-24, seed 2 had not reached it: 87.3% and still rising 4 points an epoch).
     CARD=(--pipeline image-aug --num-envs 64)
     LABEL=image-aug-default-trained-asymmetric robustness_side_by_side random_image_asym \
-      --randomize default --asymmetric-critic --episodes 3000
+      --randomize default --asymmetric-critic --episodes "${TRAIN_EPISODES:-3000}"
     ;;
   ablate)
     # Which part slows learning under --randomize default: five one-seed runs at once (seed 0,

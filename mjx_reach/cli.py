@@ -78,6 +78,9 @@ class TrainArgs:
     --demo-mode separate); 0: off. Default off, except 10 with --demo-mode separate for state
     and the detector pipelines (boxes, boxes-offset, pixel; their demos sweep the ball's camera
     ray): their measured recipe, with the entropy target it implies (see --target-entropy)."""
+    n_step: int | None = None
+    """Rewards summed before the critic target bootstraps (n-step returns, cut at an episode's
+    end); default the preset's 1, SAC's one-step target."""
     backup_entropy: bool | None = None
     """Entropy bonus in the critic target; default on, except off for --reward sparse (a sparse
     reward with termination on success cannot outweigh the bonus the agent loses by ending)."""
@@ -177,6 +180,7 @@ def build_configs(args: TrainArgs) -> tuple[training.TrainConfig, EnvConfig, sac
         "batch_size": args.batch_size,
         "updates_per_step": args.updates_per_step,
         "buffer_size": args.buffer_size,
+        "n_step": args.n_step,
     }
     for name, value in sizes.items():
         if value is not None and value < 1:

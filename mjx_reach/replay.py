@@ -234,30 +234,58 @@ def num_valid(buffer: ReplayBuffer) -> jax.Array:
     return jnp.sum(valid_mask(buffer), dtype=jnp.int32)
 
 
-def sample(buffer: ReplayBuffer, key: jax.Array, shape: tuple[int, ...]) -> dict[str, Any]:
+def sample(
+    buffer: ReplayBuffer,
+    key: jax.Array,
+    shape: tuple[int, ...],
+    n_step: int = 1,
+    gamma: float = 1.0,
+) -> dict[str, Any]:
     """Uniform sample, with replacement, of valid transitions, e.g. `shape=(G, B)`.
+
+    With `n_step` > 1 each transition runs on through the same env's next slots, up to `n_step`
+    of them, and stops after a terminal slot or before one that is no transition (a boundary,
+    the newest slot): `reward` is then the `gamma`-discounted sum of the slots' rewards,
+    `terminal` the last slot's, `next_obs` the obs after it, and `discount` is gamma^m for the
+    m slots taken (the factor of the bootstrapped value; DrQ-v2's n-step return).
 
     Returns:
         dict with the stored fields of slot t (`obs`, `action`, `reward`, `terminal`, extras;
         not `boundary`), `next_obs` (the obs of slot t+1 of the same env) and `mask` (float32,
         1 everywhere; 0 everywhere if the buffer holds no valid transition yet), all with leading
-        axes `shape`. Stored dtypes are kept (uint8 pixels stay uint8).
+        axes `shape`, and with `n_step` > 1 `discount` (float32). Stored dtypes are kept (uint8
+        pixels stay uint8).
     """
+    if n_step < 1:
+        raise ValueError(f"n_step must be >= 1, got {n_step}")
     max_steps, num_envs = buffer.max_steps, buffer.num_envs
     n = math.prod(shape)
+    valid = valid_mask(buffer)
     # Inverse-CDF sampling over the flat (T * E) validity mask: exact, one cumsum per call.
-    cdf = jnp.cumsum(valid_mask(buffer).reshape(-1), dtype=jnp.int32)
+    cdf = jnp.cumsum(valid.reshape(-1), dtype=jnp.int32)
     total = cdf[-1]
     u = jax.random.randint(key, (n,), 0, jnp.maximum(total, 1))
     flat = jnp.minimum(jnp.searchsorted(cdf, u, side="right"), max_steps * num_envs - 1)
     t, e = flat // num_envs, flat % num_envs
-    t_next = (t + 1) % max_steps
 
     def take(x: jax.Array, rows: jax.Array) -> jax.Array:
         return jnp.reshape(x[rows, e], shape + x.shape[2:])
 
     fields = {k: v for k, v in buffer.data.items() if k != "boundary"}
     batch = jax.tree.map(lambda x: take(x, t), fields)
+    taken = jnp.ones_like(t)  # slots in each sample's return so far
+    if n_step > 1:
+        reward, terminal = buffer.data["reward"][t, e], buffer.data["terminal"][t, e]
+        for k in range(1, n_step):
+            slot = (t + k) % max_steps
+            more = (taken == k) & (terminal == 0) & valid[slot, e]
+            reward = reward + jnp.where(more, gamma**k * buffer.data["reward"][slot, e], 0.0)
+            terminal = jnp.where(more, buffer.data["terminal"][slot, e], terminal)
+            taken = taken + more
+        batch["reward"] = jnp.reshape(reward, shape)
+        batch["terminal"] = jnp.reshape(terminal, shape)
+        batch["discount"] = jnp.reshape(gamma ** taken.astype(jnp.float32), shape)
+    t_next = (t + taken) % max_steps
     batch["next_obs"] = jax.tree.map(lambda x: take(x, t_next), buffer.data["obs"])
     batch["mask"] = jnp.broadcast_to(total > 0, shape).astype(jnp.float32)
     return batch
@@ -269,12 +297,14 @@ def sample_mixed(
     key: jax.Array,
     shape: tuple[int, ...],
     demo_fraction: float,
+    n_step: int = 1,
+    gamma: float = 1.0,
 ) -> dict[str, Any]:
     """Batch whose last axis is `round(B * demo_fraction)` demo and the rest online samples.
 
     Both buffers must store the same fields. The demo part comes first along the last axis of
     `shape`, and `batch["demo"]` (float32, `shape`) is 1 on its rows; `demo_fraction` is a Python
-    float (static), so the split is exact in every batch.
+    float (static), so the split is exact in every batch. `n_step`, `gamma`: as `sample`'s.
     """
     if not 0.0 <= demo_fraction <= 1.0:
         raise ValueError(f"demo_fraction must be in [0, 1], got {demo_fraction}")
@@ -282,12 +312,12 @@ def sample_mixed(
     n_demo = round(width * demo_fraction)
     is_demo = jnp.broadcast_to(jnp.arange(width) < n_demo, shape).astype(jnp.float32)
     if n_demo == 0:
-        return {**sample(buffer, key, shape), "demo": is_demo}
+        return {**sample(buffer, key, shape, n_step, gamma), "demo": is_demo}
     if n_demo == width:
-        return {**sample(demos, key, shape), "demo": is_demo}
+        return {**sample(demos, key, shape, n_step, gamma), "demo": is_demo}
     demo_key, online_key = jax.random.split(key)
-    demo = sample(demos, demo_key, (*lead, n_demo))
-    online = sample(buffer, online_key, (*lead, width - n_demo))
+    demo = sample(demos, demo_key, (*lead, n_demo), n_step, gamma)
+    online = sample(buffer, online_key, (*lead, width - n_demo), n_step, gamma)
     axis = len(lead)
     batch = jax.tree.map(lambda a, b: jnp.concatenate([a, b], axis=axis), demo, online)
     return {**batch, "demo": is_demo}

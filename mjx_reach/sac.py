@@ -15,7 +15,8 @@ on the features: CURL's joint update).
 
 `terminal` is 1 only at true terminal states; a timeout is not terminal, so the target bootstraps
 through it. Batches may carry a `mask` (1 = use this sample): every mean above is then the
-mask-weighted mean.
+mask-weighted mean, and a `discount` (an n-step return's gamma^n, `SACConfig.n_step`) that
+takes gamma's place in y.
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ from mjx_reach import networks
 
 Batch = Mapping[str, Any]
 """`obs` and `next_obs` (dicts of (B, ...)), `action` (B, A), `reward` (B,), `terminal` (B,),
-optional `mask` (B,). `update` takes the same with a leading G axis: (G, B, ...)."""
+optional `mask` and `discount` (B,). `update` takes the same with a leading G axis: (G, B, ...)."""
 Metrics = dict[str, jax.Array]
 
 
@@ -55,6 +56,11 @@ class SACConfig:
 
     gamma: float = 0.97
     """Discount factor."""
+    n_step: int = 1
+    """Steps of reward summed before bootstrapping (`replay.sample`'s n-step return; DrQ-v2
+    takes 3): the target is r_t + ... + gamma^(n-1) r_{t+n-1} + gamma^n V(s_{t+n}), cut at an
+    episode's end. 1: SAC's one-step target (on `state`, 3 and 5 learned no better:
+    docs/RESULTS.md)."""
     tau: float = 0.005
     """Target network update ratio (Polyak step size)."""
     actor_lr: float = 3e-4
@@ -293,7 +299,8 @@ def soft_target(
     if state.config.backup_entropy:
         soft_value = soft_value - alpha * next_log_prob
     not_terminal = 1.0 - batch["terminal"].astype(jnp.float32)
-    y = batch["reward"].astype(jnp.float32) + state.config.gamma * not_terminal * soft_value
+    discount = batch.get("discount", state.config.gamma)  # gamma^m of an m-step return
+    y = batch["reward"].astype(jnp.float32) + discount * not_terminal * soft_value
     return jax.lax.stop_gradient(y)
 
 

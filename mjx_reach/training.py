@@ -383,10 +383,11 @@ class Trainer:
         shape = (sac_cfg.updates_per_step, sac_cfg.batch_size)
 
         def sample(state: TrainState, key: jax.Array):
+            returns = sac_cfg.n_step, sac_cfg.gamma
             if state.demo_buffer is None:
-                return replay.sample(state.buffer, key, shape)
+                return replay.sample(state.buffer, key, shape, *returns)
             return replay.sample_mixed(
-                state.buffer, state.demo_buffer, key, shape, cfg.demo_fraction
+                state.buffer, state.demo_buffer, key, shape, cfg.demo_fraction, *returns
             )
 
         @jax.jit  # traced once: `skip` takes its metrics' shapes from the same trace

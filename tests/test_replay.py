@@ -198,6 +198,43 @@ def test_reset_transitions_are_never_sampled():
     assert len(seen) == expected
 
 
+def test_n_step_returns_stop_at_episode_ends_and_the_newest_slot():
+    env = FakeVecEnv()
+    example = replay.make_step(env.reset().obs, jnp.zeros((E, A)), env.step(env.reset(), None))
+    buf = _rollout(env, replay.init(example, capacity=16 * E), steps=30)
+    gamma = 0.5
+    sample = jax.jit(replay.sample, static_argnames=("shape", "n_step"))
+    b = _np(sample(buf, jax.random.key(4), (5000,), n_step=3, gamma=gamma))
+    one = _np(_sample(buf, jax.random.key(4), (5000,)))
+    np.testing.assert_array_equal(b["obs"]["clock"], one["obs"]["clock"])  # the same draws
+    taken = b["next_obs"]["clock"] - b["obs"]["clock"]
+    np.testing.assert_array_equal(b["next_obs"]["episode"], b["obs"]["episode"])
+    assert set(np.unique(taken)) == {1, 2, 3}
+    np.testing.assert_allclose(b["discount"], gamma**taken)
+    # Rewards by (env, clock of the slot's obs), read from the buffer.
+    env_id = b["obs"]["episode"] // 1000
+    clock = np.asarray(buf.data["obs"]["clock"])
+    rewards = {
+        (e, int(c)): float(r)
+        for t_row, r_row in zip(clock, np.asarray(buf.data["reward"]), strict=True)
+        for e, (c, r) in enumerate(zip(t_row, r_row, strict=True))
+    }
+    samples = list(zip(env_id, b["obs"]["clock"], taken, strict=True))
+    last = [rewards[(e, c + m - 1)] for e, c, m in samples]
+    expected = [sum(gamma**k * rewards[(e, c + k)] for k in range(m)) for e, c, m in samples]
+    np.testing.assert_allclose(b["reward"], expected, rtol=1e-6)
+    # Cut short only by an episode's last transition (reward 2) or the buffer's newest slot.
+    newest = clock.max() - 1
+    short = taken < 3
+    ended = (np.asarray(last) == 2.0) | (b["obs"]["clock"] + taken - 1 == newest)
+    assert short.any() and ended[short].all()
+    np.testing.assert_array_equal(
+        b["terminal"], ((np.asarray(last) == 2.0) & (env_id % 2 == 0)).astype(np.float32)
+    )
+    with pytest.raises(ValueError, match="n_step must be >= 1"):
+        replay.sample(buf, jax.random.key(0), (4,), n_step=0)
+
+
 def test_reach_env_transitions_stay_within_episodes():
     """The real env's next-step auto-reset: obs and next_obs share the episode's ball."""
     from mjx_reach import env as reach

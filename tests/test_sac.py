@@ -243,6 +243,15 @@ def test_terminal_stops_bootstrap_but_timeout_does_not(state, batch):
     assert np.all(np.abs(y - reward) > 1e-3)
 
 
+def test_an_n_step_discount_takes_gammas_place(state, batch):
+    key = jax.random.key(14)
+    discount = jnp.linspace(0.5, 0.9, B)
+    y = np.asarray(_soft_target(state, {**batch, "discount": discount}, key))
+    one_step = _np_target(state, batch, key) - np.asarray(batch["reward"])  # gamma * soft V
+    expected = np.asarray(batch["reward"]) + np.asarray(discount) / CFG.gamma * one_step
+    np.testing.assert_allclose(y, expected, rtol=2e-5, atol=1e-5)
+
+
 def test_mask_drops_samples(state, batch):
     key = jax.random.key(14)
     mask = jnp.array([1.0] * (B // 2) + [0.0] * (B // 2))
