@@ -156,12 +156,16 @@ case "${1:-}" in
       "jitter_asym --pipeline curl --curl.colour-jitter 0.2 --asymmetric-critic"
       "image_aug --pipeline image-aug"
       "image_aug_asym --pipeline image-aug --asymmetric-critic"
+      # Cloned demos closed the greedy policy's gap where they were tried (docs/RESULTS.md); the
+      # randomised image-aug's greedy success under all of `default` was 8-12 points under its
+      # sampled training success (2026-12-24).
+      "image_aug_asym_demos --pipeline image-aug --asymmetric-critic --demos 256 --demo-mode separate --bc-weight 10"
     )
     for spec in "${runs[@]}"; do
       read -r name flags <<< "$spec"
       [ -n "${LEVERS:-}" ] && [[ " $LEVERS " != *" $name "* ]] && continue
       # shellcheck disable=SC2086  # flags: several words on purpose
-      XLA_PYTHON_CLIENT_MEM_FRACTION=0.17 train_run "lever_$name" 480 --num-envs 64 \
+      XLA_PYTHON_CLIENT_MEM_FRACTION=0.15 train_run "lever_$name" 480 --num-envs 64 \
         --episodes 3000 --randomize default $flags --eval-episodes 0 &
     done
     wait
