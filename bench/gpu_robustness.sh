@@ -157,8 +157,8 @@ case "${1:-}" in
       "image_aug --pipeline image-aug"
       "image_aug_asym --pipeline image-aug --asymmetric-critic"
       # Cloned demos closed the greedy policy's gap where they were tried (docs/RESULTS.md); the
-      # randomised image-aug's greedy success under all of `default` was 8-12 points under its
-      # sampled training success (2026-12-24).
+      # randomised image-aug's two converged seeds were 8 and 12 points under their sampled
+      # training success, greedy under all of `default` (2026-12-24).
       "image_aug_asym_demos --pipeline image-aug --asymmetric-critic --demos 256 --demo-mode separate --bc-weight 10"
     )
     for spec in "${runs[@]}"; do

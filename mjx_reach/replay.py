@@ -275,7 +275,7 @@ def sample(
     batch = jax.tree.map(lambda x: take(x, t), fields)
     taken = jnp.ones_like(t)  # slots in each sample's return so far
     if n_step > 1:
-        reward, terminal = buffer.data["reward"][t, e], buffer.data["terminal"][t, e]
+        reward, terminal = (jnp.reshape(batch[k], (n,)) for k in ("reward", "terminal"))
         for k in range(1, n_step):
             slot = (t + k) % max_steps
             more = (taken == k) & (terminal == 0) & valid[slot, e]
