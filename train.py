@@ -153,8 +153,9 @@ def run(ready: launch.Launch, args: cli.TrainArgs, devices: int) -> None:
             recording = float(metrics.get("train/recording_demos", 0.0))
             demos_s += seconds * recording
             learning_s += seconds * (1.0 - recording)
-            # Throughput of all seeds together.
-            steps = cfg.steps_per_epoch * cfg.num_envs * cfg.seeds
+            # Throughput of the seeds that trained this epoch, together (the others are held).
+            trained = cfg.seeds - int(np.sum(per_seed.get("train/held", 0.0)))
+            steps = cfg.steps_per_epoch * cfg.num_envs * trained
             metrics["perf/env_steps_per_s"] = steps / seconds
             metrics["perf/updates_per_s"] = (
                 steps

@@ -181,10 +181,13 @@ def check_finite(
     metrics: dict[str, np.ndarray], epoch: int, saver: checkpoint.CheckpointSaver
 ) -> None:
     """FloatingPointError on any metric not finite in any seed (`metrics`: (seeds,) arrays),
-    naming the last good checkpoint of `saver`'s."""
-    bad = sorted(k for k, v in metrics.items() if not np.all(np.isfinite(v)))
+    naming the last good checkpoint of `saver`'s. A held seed's step means are NaN by design
+    (`training.hold_finished`): its metrics are not checked."""
+    held = np.asarray(metrics.get("train/held", 0.0)).reshape(-1) > 0
+    broken = {k: ~np.isfinite(v) & ~held for k, v in metrics.items()}
+    bad = sorted(k for k, v in broken.items() if np.any(v))
     if bad:
-        seeds = sorted({int(k) for n in bad for k in np.flatnonzero(~np.isfinite(metrics[n]))})
+        seeds = sorted({int(k) for n in bad for k in np.flatnonzero(broken[n])})
         which = f" (seed index {', '.join(map(str, seeds))})" if len(metrics[bad[0]]) > 1 else ""
         last = saver.latest_step()
         where = f"the last good checkpoint is epoch {last}" if last else "no checkpoint was saved"

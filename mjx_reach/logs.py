@@ -142,15 +142,21 @@ SEED_COLUMNS = (
 def seed_summary(
     metrics: Mapping[str, Any], per_seed: Sequence[str] = SEED_COLUMNS
 ) -> dict[str, float]:
-    """Scalars of the metrics of N agents (every value an (N,) array): each key's mean and, if
-    N > 1, `<key>/seed<k>` for each key in `per_seed` (their spread is what `plot_success`
+    """Scalars of the metrics of N agents (every value an (N,) array): each key's mean over the
+    agents that have a value (a held agent's step means are NaN, `training.hold_finished`) and,
+    if N > 1, `<key>/seed<k>` for each key in `per_seed` (their spread is what `plot_success`
     shades)."""
     values = {key: np.asarray(value, np.float64).reshape(-1) for key, value in metrics.items()}
-    summary = {key: float(np.mean(v)) for key, v in values.items()}
+    summary = {key: _mean_of_present(v) for key, v in values.items()}
     for key in per_seed:
         if key in values and values[key].size > 1:
             summary.update({f"{key}/seed{k}": float(v) for k, v in enumerate(values[key])})
     return summary
+
+
+def _mean_of_present(values: np.ndarray) -> float:
+    present = values[~np.isnan(values)]
+    return float(np.mean(present)) if present.size else float("nan")
 
 
 def seed_spread(rates: np.ndarray) -> str:

@@ -485,22 +485,7 @@ class Trainer:
 
         def epoch(state: TrainState) -> tuple[TrainState, dict[str, jax.Array]]:
             state, metrics = jax.lax.scan(step, state, None, length=cfg.steps_per_epoch)
-            metrics = jax.tree.map(jnp.mean, metrics)
-            metrics.update(
-                {
-                    "episode/success_rate": success_rate(state.stats),
-                    "episode/final_distance": mean_final_distance(state.stats),
-                    "env/nan_resets": jnp.sum(state.env.metrics["nan_resets"]),
-                    "episodes": state.stats.finished,
-                    "env_steps": state.env_steps * cfg.num_envs,
-                    "train/buffer_transitions": replay.num_valid(state.buffer),
-                    # Not finite as soon as one parameter is: the host stops the run on it.
-                    "train/param_norm": optax.tree.norm(
-                        (state.agent.actor_params, state.agent.critic_params)
-                    ),
-                }
-            )
-            return state, metrics
+            return state, {**jax.tree.map(jnp.mean, metrics), **epoch_summary(state, cfg.num_envs)}
 
         return epoch
 
@@ -520,9 +505,14 @@ class Trainer:
     def make_seeds_epoch(
         self, batch_sharding: jax.sharding.Sharding | None = None
     ) -> Callable[[TrainState], tuple[TrainState, dict[str, jax.Array]]]:
-        """`make_epoch` over the seed axis of `init_seeds`' state: every metric gets it too."""
+        """`make_epoch` over the seed axis of `init_seeds`' state: every metric gets it too. With
+        several seeds, an agent that has finished `episodes` is held (`hold_finished`) while the
+        slowest trains on, as its one-seed run would have stopped there."""
+        cfg = self.config
         epoch = self.make_epoch(batch_sharding)
-        return over_seeds(epoch, self.config.seeds, self.seeds_batched)
+        if cfg.seeds > 1:
+            epoch = hold_finished(epoch, cfg.episodes, cfg.num_envs)
+        return over_seeds(epoch, cfg.seeds, self.seeds_batched)
 
 
 def seed_keys(config: TrainConfig) -> jax.Array:
@@ -550,6 +540,48 @@ def over_seeds(fn: Callable, seeds: int, batched: bool = True) -> Callable:
         return jax.tree.map(lambda x: x[None], out)
 
     return one
+
+
+def hold_finished(epoch: Callable, episodes: int, num_envs: int) -> Callable:
+    """One agent's `epoch` that leaves its state as it is once `episodes` episodes have finished.
+
+    Its metrics then say `train/held` 1 (else 0); those of the state (`episodes`, the success
+    rate, ...) are the held state's, and the epoch's means over its steps (losses, rewards) are
+    NaN: there were no steps. Run one after another (`lax.map`), a held agent costs nothing, so
+    the frame learners' seeds that finish early free the device for the slowest one.
+    """
+
+    def held(state: TrainState) -> tuple[TrainState, dict[str, jax.Array]]:
+        summary = epoch_summary(state, num_envs)
+        shapes = jax.eval_shape(epoch, state)[1]
+        nan = {
+            k: jnp.full(v.shape, jnp.nan, v.dtype) for k, v in shapes.items() if k not in summary
+        }
+        return state, {**nan, **summary, "train/held": jnp.float32(1.0)}
+
+    def trained(state: TrainState) -> tuple[TrainState, dict[str, jax.Array]]:
+        state, metrics = epoch(state)
+        return state, {**metrics, "train/held": jnp.float32(0.0)}
+
+    @functools.wraps(epoch)
+    def epoch_or_hold(state: TrainState) -> tuple[TrainState, dict[str, jax.Array]]:
+        return jax.lax.cond(state.stats.finished >= episodes, held, trained, state)
+
+    return epoch_or_hold
+
+
+def epoch_summary(state: TrainState, num_envs: int) -> dict[str, jax.Array]:
+    """The metrics of an epoch read off its final state (not means over its steps)."""
+    return {
+        "episode/success_rate": success_rate(state.stats),
+        "episode/final_distance": mean_final_distance(state.stats),
+        "env/nan_resets": jnp.sum(state.env.metrics["nan_resets"]),
+        "episodes": state.stats.finished,
+        "env_steps": state.env_steps * num_envs,
+        "train/buffer_transitions": replay.num_valid(state.buffer),
+        # Not finite as soon as one parameter is: the host stops the run on it.
+        "train/param_norm": optax.tree.norm((state.agent.actor_params, state.agent.critic_params)),
+    }
 
 
 def select_seed(tree: T, k: int) -> T:

@@ -308,6 +308,34 @@ def test_seed_axis_agent_k_is_the_one_seed_run(plain, batched):
         print(f"seed {seed}: largest error of any float leaf, relative to its scale, {worst:.1e}")
 
 
+@pytest.mark.parametrize("batched", [True, False], ids=["vmap", "one-by-one"])
+def test_a_seed_that_has_finished_its_episodes_is_held(batched):
+    cfg = dataclasses.replace(PLAIN.config, seed=3, seeds=2)
+    two = dataclasses.replace(PLAIN, config=cfg)
+    over = functools.partial(training.over_seeds, seeds=2, batched=batched)
+    epoch = jax.jit(over(two.make_epoch()), compiler_options=FAST_COMPILE)
+    hold = training.hold_finished(two.make_epoch(), cfg.episodes, cfg.num_envs)
+    held_epoch = jax.jit(over(hold), compiler_options=FAST_COMPILE)
+    state = jax.jit(over(two.init), compiler_options=FAST_COMPILE)(training.seed_keys(cfg))
+    state, _ = epoch(state)  # the buffer is full: the next epoch updates
+    # Seed 3 has finished its episodes, seed 4 not.
+    finished = state.stats.finished.at[0].set(cfg.episodes)
+    state = state.replace(stats=state.stats.replace(finished=finished))
+
+    after, metrics = held_epoch(state)
+    np.testing.assert_array_equal(metrics["train/held"], [1.0, 0.0])
+    before, held = _leaves(training.select_seed(state, 0)), _leaves(training.select_seed(after, 0))
+    changed = [path for path in before if not _bitwise_equal(held[path], before[path])]
+    assert not changed, f"the held seed's {changed} changed"
+    for key in LOSS_KEYS:  # no steps: no means over them; the other seed's are real
+        assert np.isnan(metrics[key][0]) and np.isfinite(metrics[key][1]), key
+    assert int(metrics["episodes"][0]) == cfg.episodes
+    # The other seed's epoch is the one it runs without holding.
+    free, _ = epoch(state)
+    assert int(training.select_seed(after, 1).agent.step) > 0
+    _assert_close_to(training.select_seed(after, 1), training.select_seed(free, 1), "seed 4")
+
+
 def test_one_seed_state_is_the_plain_run_with_a_leading_axis(plain):
     # train.py always trains through `init_seeds`; one seed calls `init` itself, unbatched (a
     # program of its own, so its floats may round differently).
