@@ -39,6 +39,14 @@ SCRIPT = textwrap.dedent(
     import json, re, sys
     from pathlib import Path
 
+    # First of all, before anything here can start a backend: importing train.py starts none
+    # (test_importing_train_starts_no_backend reads this; one interpreter start fewer).
+    sys.path.insert(0, {root!r})
+    import train
+    from jax._src import xla_bridge
+
+    backends_after_import = sorted(xla_bridge._backends)
+
     import jax
     import numpy as np
 
@@ -55,7 +63,8 @@ SCRIPT = textwrap.dedent(
     NUM_ENVS = trainer.config.num_envs
     key = jax.random.key(0)
     abstract = jax.eval_shape(trainer.init, key)
-    report = {{"device_count": jax.device_count()}}
+    report = {{"backends_after_import": backends_after_import}}
+    report["device_count"] = jax.device_count()
     compiles = []  # XLA compilations of anything, as jax.monitoring reports them
     jax.monitoring.register_event_duration_secs_listener(
         lambda event, _, **kw: compiles.append(event)
@@ -200,7 +209,7 @@ def two_device_dir(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def report(one_device, two_device_dir) -> dict:
     """Run the 2-device side in a fresh interpreter and parse its JSON report."""
-    code = SCRIPT.format(tests=str(ROOT / "tests"), epochs=EPOCHS)
+    code = SCRIPT.format(root=str(ROOT), tests=str(ROOT / "tests"), epochs=EPOCHS)
     folder = one_device[2]
     # The suite's XLA flags (conftest: optimisation level 0) and 2 CPU devices.
     flags = "--xla_force_host_platform_device_count=2 --xla_cpu_use_fusion_emitters=false"
@@ -380,15 +389,9 @@ def test_layout_with_a_seed_axis_keeps_the_seeds_whole():
         sharding.train_state_shardings(shapes, sharding.make_mesh(1), 4)
 
 
-def test_importing_train_starts_no_backend():
+def test_importing_train_starts_no_backend(report):
     # `--distributed` calls jax.distributed.initialize() first thing in train(), which JAX
     # refuses once a backend exists: importing the CLI and the package must not create one.
-    code = (
-        "import train\n"
-        "from jax._src import xla_bridge\n"
-        "assert not xla_bridge._backends, sorted(xla_bridge._backends)\n"
-    )
-    result = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT
-    )
-    assert result.returncode == 0, result.stderr[-2000:]
+    # Checked first thing in the 2-device subprocess, a fresh interpreter.
+    assert report["backends_after_import"] == []
+    assert report["device_count"] == 2  # the check ran where backends are made
