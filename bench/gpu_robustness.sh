@@ -19,7 +19,8 @@
 #   python bench/robustness.py --report runs/gpu/robustness_clean.jsonl runs/gpu/robustness_random.jsonl
 # Needs the project's wheels in .whl/ (bench/gpu_setup.sh). EPISODES: per seed and condition.
 # TRAIN_LIMIT and EVAL_LIMIT: random-image-asym's time limits, for a call with less time left;
-# TRAIN_EPISODES its episodes per seed (default 3000).
+# TRAIN_EPISODES its episodes per seed (default 3000); SAMPLED="clean all" also scores its
+# seeds' sampled policy under those conditions once the greedy rows are done (SAMPLED_LIMIT s).
 source bench/gpu_setup.sh
 CARD=(--pipeline curl --num-envs 64)  # the card's command
 EPISODES=${EPISODES:-1000}
@@ -102,6 +103,15 @@ robustness_side_by_side() {  # name, train.py flags: seeds 0-2 as 3 one-seed run
     --markdown "$OUT/robustness_$name.md" > "/tmp/r/${name}_eval.log" 2>&1
   stamp "$name: bench/robustness.py exited with status $?"
   wait
+  if [ -n "${SAMPLED:-}" ]; then  # the same seeds' sampled policy: greedy gap or perception?
+    # shellcheck disable=SC2086  # SAMPLED is a list of condition names
+    timeout "${SAMPLED_LIMIT:-240}" python3 bench/robustness.py "${specs[@]}" --policy sampled \
+      --conditions $SAMPLED --episodes "$EPISODES" --compile-threads 4 \
+      --out "$OUT/robustness_$name.jsonl" \
+      --markdown "$OUT/robustness_$name.md" > "/tmp/r/${name}_sampled.log" 2>&1
+    stamp "$name: bench/robustness.py --policy sampled exited with status $?"
+    keep_log "${name}_sampled" 30
+  fi
   for k in 0 1 2; do keep_log "${name}_s$k" 6; done
   keep_log "${name}_eval" 70
 }

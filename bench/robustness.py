@@ -5,6 +5,7 @@ and wider.
     python bench/robustness.py runs/curl-clean runs/curl-random --out runs/robustness.jsonl
     python bench/robustness.py clean=runs/a random=runs/b --conditions clean light "all x1.5"
     python bench/robustness.py --report runs/gpu/robustness_*.jsonl   # the table alone
+    python bench/robustness.py runs/b --policy sampled --conditions clean all  # a column beside
 
 A run is a `train.py` run directory (or its `checkpoints/` folder), `LABEL=DIR` to name its
 column (default: `clean-trained`, or the preset it was trained with, e.g. `default-trained`).
@@ -185,9 +186,17 @@ def _wait_for(path: Path, directory: Path, wait_s: float, what: str) -> None:
         time.sleep(1.0)
 
 
-def make_program(trainer: training.Trainer, episodes: int, seed: int):
-    """`evaluation.greedy_program` on the episodes of key `seed` (as `train.py eval`)."""
-    return evaluation.greedy_program(trainer, episodes, jax.random.key(seed))
+def make_program(trainer: training.Trainer, episodes: int, seed: int, policy: str = "greedy"):
+    """`evaluation.greedy_program` on the episodes of key `seed` (as `train.py eval`), or with
+    `policy="sampled"` the same episodes with actions sampled from the policy as in training."""
+    key = jax.random.key(seed)
+    if policy == "greedy":
+        return evaluation.greedy_program(trainer, episodes, key)
+    return jax.jit(
+        lambda agents: evaluation.evaluate_agents(
+            trainer, agents, episodes, key, deterministic=False
+        )
+    )
 
 
 def compile_program(
@@ -195,11 +204,12 @@ def compile_program(
     abstract_agents: Any,
     episodes: int,
     seed: int,
+    policy: str = "greedy",
     compiler_options: dict[str, Any] | None = None,
 ):
     """(compiled program, seconds to trace, lower and compile it) from the agents' shapes."""
     start = time.perf_counter()
-    lowered = make_program(trainer, episodes, seed).lower(abstract_agents)
+    lowered = make_program(trainer, episodes, seed, policy).lower(abstract_agents)
     compiled = lowered.compile(compiler_options=compiler_options)
     return compiled, time.perf_counter() - start
 
@@ -234,10 +244,15 @@ def training_record(run: Run) -> dict[str, Any] | None:
     }
 
 
-def done_pairs(path: Path) -> set[tuple[str, str]]:
-    """(run directory, condition) pairs already in the JSON lines file `path` (condition
+def done_pairs(path: Path) -> set[tuple[str, str, str]]:
+    """(run directory, condition, policy) already in the JSON lines file `path` (condition
     `training`: the run's training record)."""
-    return {(r["path"], r.get("condition", "training")) for r in read_records([path])}
+    return {(r["path"], r.get("condition", "training"), _policy(r)) for r in read_records([path])}
+
+
+def _policy(record: dict[str, Any]) -> str:
+    """How a record's policy acted: `greedy` (records from before the field) or `sampled`."""
+    return record.get("policy", "greedy")
 
 
 def check_labels(loaded: Sequence[Run]) -> None:
@@ -278,10 +293,11 @@ def evaluate_runs(
     seed: int,
     threads: int = 2,
     wait_s: float | None = None,
+    policy: str = "greedy",
 ) -> None:
     """Score every run of `specs` under every condition of `chosen`, appending to `out` (the
     arguments are `main`'s flags)."""
-    done = done_pairs(out)
+    done = {(path, condition) for path, condition, p in done_pairs(out) if p == policy}
     out.parent.mkdir(parents=True, exist_ok=True)
     device = jax.devices()[0].device_kind
     with concurrent.futures.ThreadPoolExecutor(max_workers=threads) as pool:
@@ -298,7 +314,7 @@ def evaluate_runs(
                 if run.directory not in shapes:
                     shapes[run.directory] = abstract_agents(run.trainer)
                 programs[trainer] = pool.submit(
-                    compile_program, trainer, shapes[run.directory], episodes, seed
+                    compile_program, trainer, shapes[run.directory], episodes, seed, policy
                 )
         print(f"robustness: compiling {len(programs)} programs ({threads} at a time)", flush=True)
         for run in loaded:
@@ -309,7 +325,8 @@ def evaluate_runs(
                 if status != "0":
                     raise RuntimeError(f"{run.directory}: train.py exited with status {status}")
             record = training_record(run)
-            if record is not None and (_key(run), "training") not in done:
+            trained_done = any(k[:2] == (_key(run), "training") for k in done_pairs(out))
+            if record is not None and not trained_done:
                 append(out, record)
             if not todo:
                 continue
@@ -329,7 +346,9 @@ def evaluate_runs(
                 cfg = run.trainer.config
                 record = {
                     "record": "eval",
-                    "run": run.label,
+                    # A column of its own: the same run's greedy one stays beside it.
+                    "run": run.label if policy == "greedy" else f"{run.label} ({policy})",
+                    "policy": policy,
                     "path": _key(run),
                     "trained": dataclasses.asdict(run.trainer.env_config.randomize),
                     "condition": condition.name,
@@ -391,9 +410,10 @@ def report(records: Sequence[dict[str, Any]]) -> str:
     cells = {(r["run"], r["part"], r["scale"]): r for r in evals}
     episodes = sorted({r["episodes"] for r in evals})
     lines = [
-        f"Greedy success on {' / '.join(map(str, episodes))} episodes per seed, the same "
-        "episodes (initial poses and balls) in every row; mean over seeds (min-max). * marks a "
-        "condition inside the run's own training ranges.",
+        f"Greedy success (a `(sampled)` column: actions sampled as in training) on "
+        f"{' / '.join(map(str, episodes))} episodes per seed, the same episodes (initial poses "
+        "and balls) in every row; mean over seeds (min-max). * marks a condition inside the "
+        "run's own training ranges.",
         "",
         "| condition | scale | " + " | ".join(labels) + " |",
         "|---|---:|" + "---:|" * len(labels),
@@ -436,7 +456,8 @@ def _targets(labels, evals, trained, curves) -> list[str]:
     (<= 1.5x)."""
     clean = next((label for label in labels if not trained[label].enabled), None)
     lines = []
-    for label in [x for x in labels if trained[x].enabled]:
+    sampled = {r["run"] for r in evals if _policy(r) != "greedy"}
+    for label in [x for x in labels if trained[x].enabled and x not in sampled]:
         inside = [
             r
             for r in evals
@@ -475,6 +496,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--wide", type=float, default=WIDE, help="the wider ranges' scale")
     parser.add_argument("--compile-threads", type=int, default=2)
     parser.add_argument(
+        "--policy", choices=("greedy", "sampled"), default="greedy",
+        help="act with tanh(mean) (the exported policy) or sample as in training: whether a "
+        "shortfall is the greedy policy's or the perception's",
+    )  # fmt: skip
+    parser.add_argument(
         "--wait", type=float, metavar="SECONDS",
         help=f"wait up to this long for each run's config.json and {EXIT_FILE}",
     )  # fmt: skip
@@ -494,7 +520,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 compilation.enable_cache()
             evaluate_runs(
                 args.runs, chosen, args.out, args.episodes, args.seed, args.compile_threads,
-                args.wait,
+                args.wait, args.policy,
             )  # fmt: skip
             paths = [args.out]
     except (ValueError, RuntimeError, checkpoint.CheckpointError) as e:

@@ -17,6 +17,7 @@ import functools
 import importlib.util
 import io
 import json
+import shutil
 import sys
 from pathlib import Path
 
@@ -191,6 +192,29 @@ def test_a_second_call_skips_what_is_done(evaluated, saved_runs):
     assert code == 0, err
     assert "compiling 0 programs" in stdout and "restored" not in stdout
     assert out.read_text() == before
+
+
+def test_the_sampled_policy_is_a_column_beside_the_greedy_one(evaluated, saved_runs, tmp_path):
+    out = tmp_path / "robustness.jsonl"
+    shutil.copy(evaluated[0], out)
+    args = ["--out", out, "--conditions", "clean", "--episodes", EVAL_EPISODES]
+    with pytest.MonkeyPatch.context() as patch:
+        fast = functools.partial(robustness.compile_program, compiler_options=FAST_COMPILE)
+        patch.setattr(robustness, "compile_program", fast)
+        code, stdout, err = _main(saved_runs["random"], *args, "--policy", "sampled")
+    assert code == 0, err
+    assert "compiling 1 programs" in stdout  # the greedy records do not count as done
+    records = robustness.read_records([out])
+    sampled = [r for r in records if r.get("policy") == "sampled"]
+    assert [(r["run"], r["condition"]) for r in sampled] == [("default-trained (sampled)", "clean")]
+    greedy = next(
+        r for r in records if r["run"] == "default-trained" and r.get("condition") == "clean"
+    )
+    assert sampled[0]["final_distance"] != greedy["final_distance"]  # its actions were drawn
+    table = stdout[stdout.index("Greedy success") :]
+    assert "| clean-trained | default-trained | default-trained (sampled) |" in table
+    assert "default-trained (sampled):" not in table  # the targets are the greedy policy's
+    assert "- default-trained: lowest mean success" in table
 
 
 def test_runs_that_share_a_label_are_the_seeds_of_one_column(evaluated):
