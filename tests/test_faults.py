@@ -27,7 +27,7 @@ import numpy as np
 import pytest
 from test_cli import ROOT, assert_user_error, cli, train
 
-from mjx_reach import checkpoint, runs, training
+from mjx_reach import checkpoint, launch, runs, training
 
 TINY = [
     "--num-envs", "2",
@@ -284,3 +284,14 @@ def test_non_finite_parameters_stop_the_run_and_keep_the_last_good_checkpoint(
     config = checkpoint.load_config(ckpt)
     state, _ = runs.restore_run(ckpt, runs.trainer_from_json(config, logdir), config)
     chex.assert_tree_all_finite(state.agent.actor_params)
+
+
+def test_a_held_seeds_nan_step_means_are_not_a_divergence(tmp_path):
+    held = {"train/held": np.array([1.0, 0.0]), "train/critic_loss": np.array([np.nan, 0.5])}
+    with checkpoint.CheckpointSaver(tmp_path / "ckpt") as saver:
+        launch.check_finite(held, epoch=3, saver=saver)  # seed 0 is held: nothing raised
+        diverged = {**held, "train/actor_loss": np.array([0.1, np.inf])}
+        with pytest.raises(
+            FloatingPointError, match=r"train/actor_loss not finite \(seed index 1\)"
+        ):
+            launch.check_finite(diverged, epoch=3, saver=saver)

@@ -11,7 +11,14 @@ import pytest
 from PIL import Image
 from tensorboardX.proto.event_pb2 import Event
 
-from mjx_reach.logs import MetricsLogger, plot_success, read_metrics, tile_frames, write_video
+from mjx_reach.logs import (
+    MetricsLogger,
+    plot_success,
+    read_metrics,
+    seed_summary,
+    tile_frames,
+    write_video,
+)
 
 
 def read_events(logdir: Path) -> list[Event]:
@@ -192,3 +199,18 @@ def test_write_video_bad_frames(tmp_path, frames, match):
 def test_write_video_bad_suffix(tmp_path):
     with pytest.raises(ValueError, match=r"\.mp4 or \.gif"):
         write_video(camera_frames(), tmp_path / "episode.avi")
+
+
+def test_the_seeds_mean_leaves_out_a_held_seeds_missing_step_means():
+    # training.hold_finished: a held seed has no steps, so its losses are NaN; its success is real.
+    summary = seed_summary(
+        {
+            "train/critic_loss": np.array([np.nan, 2.0, 4.0]),
+            "episode/success_rate": np.array([1.0, 0.5, 0.0]),
+            "train/held": np.array([1.0, 0.0, 0.0]),
+        }
+    )
+    assert summary["train/critic_loss"] == 3.0
+    assert summary["episode/success_rate"] == 0.5
+    assert summary["episode/success_rate/seed0"] == 1.0
+    assert np.isnan(seed_summary({"x": np.array([np.nan, np.nan])})["x"])
