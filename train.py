@@ -132,7 +132,9 @@ def run(ready: launch.Launch, args: cli.TrainArgs, devices: int) -> None:
     with (
         checkpoint.CheckpointSaver(ckpt_dir, max_to_keep=args.keep_checkpoints) as saver,
         logs.MetricsLogger(
-            logdir, resume_step=int(state.env_steps[0]) * cfg.num_envs if args.resume else None
+            # The run's clock, as logged below: the seeds still training have the most env steps.
+            logdir,
+            resume_step=int(state.env_steps.max()) * cfg.num_envs if args.resume else None,
         ) as logger,
         tqdm(
             total=cfg.episodes, initial=min(finished, cfg.episodes), unit="ep", dynamic_ncols=True
@@ -150,6 +152,8 @@ def run(ready: launch.Launch, args: cli.TrainArgs, devices: int) -> None:
             epoch += 1
             launch.check_finite(per_seed, epoch, saver)
             metrics = logs.seed_summary(per_seed)
+            # Not the seeds' mean: a held seed's env steps stopped (`training.hold_finished`).
+            metrics["env_steps"] = float(np.max(per_seed["env_steps"]))
             recording = float(metrics.get("train/recording_demos", 0.0))
             demos_s += seconds * recording
             learning_s += seconds * (1.0 - recording)
