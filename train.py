@@ -143,7 +143,7 @@ def run(ready: launch.Launch, args: cli.TrainArgs, devices: int) -> None:
     ):
         while finished < cfg.episodes and not signals:
             tick, compiled_before = time.perf_counter(), compilation.compile_stats()
-            state, per_seed = ready.epoch(state)
+            state, per_seed = ready.epoch(state, ready.target)
             per_seed = {k: np.asarray(v) for k, v in jax.device_get(per_seed).items()}
             compiled = compilation.compile_stats()
             if eval_program is None and args.eval_episodes:  # after the epoch's own compile

@@ -55,7 +55,7 @@ def main(argv: list[str]) -> None:
         print(f"open_run {time.perf_counter() - start:6.1f} s (the init's trace)", flush=True)
         keys = training.seed_keys(ready.trainer.config)
         _stages("init", jax.jit(ready.init_seeds, out_shardings=ready.layout), keys)
-        _stages("epoch", ready.epoch, ready.shapes)
+        _stages("epoch", ready.epoch, ready.shapes, ready.target)
         if args.eval_episodes:
             key = jax.random.key(evaluation.EVAL_SEED)
             greedy = evaluation.greedy_program(ready.trainer, args.eval_episodes, key)

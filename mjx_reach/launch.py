@@ -22,8 +22,9 @@ from mjx_reach import checkpoint, compilation, curl, evaluation, run_dir, runs, 
 from mjx_reach.cli import TrainArgs, build_configs
 from mjx_reach.pipelines import get_pipeline
 
-Epoch = Callable[[training.TrainState], tuple[training.TrainState, dict[str, jax.Array]]]
-"""One jitted epoch of every seed: the state in (donated), the state and (seeds,) metrics out."""
+Epoch = Callable[[training.TrainState, jax.Array], tuple[training.TrainState, dict[str, jax.Array]]]
+"""One jitted epoch of every seed: the state in (donated) and the run's episodes target
+(`Launch.target`), the state and (seeds,) metrics out."""
 Evaluation = Callable[[Any], dict[str, jax.Array]]
 """The compiled greedy evaluation of every seed's agent (`Launch.compile_evaluation`)."""
 
@@ -99,6 +100,11 @@ class Launch:
             self.checkpoints, self.trainer, self.saved, shardings=self.layout, shapes=self.shapes
         )
 
+    @property
+    def target(self) -> np.ndarray:
+        """The run's `--episodes`, the epoch's second argument: () int32."""
+        return np.int32(self.trainer.config.episodes)
+
     def config_json(self) -> dict[str, Any]:
         """The run's configs as saved beside every checkpoint and as `config.json`."""
         return runs.configs_to_json(self.trainer)
@@ -168,7 +174,7 @@ def open_run(
     split = sharding.batch_sharding(mesh) if mesh.size > 1 else None
     epoch = jax.jit(
         trainer.make_seeds_epoch(split),
-        in_shardings=(layout,),
+        in_shardings=(layout, sharding.replicated(mesh)),
         out_shardings=(layout, sharding.replicated(mesh)),
         donate_argnums=0,
     )

@@ -504,15 +504,24 @@ class Trainer:
 
     def make_seeds_epoch(
         self, batch_sharding: jax.sharding.Sharding | None = None
-    ) -> Callable[[TrainState], tuple[TrainState, dict[str, jax.Array]]]:
-        """`make_epoch` over the seed axis of `init_seeds`' state: every metric gets it too. With
-        several seeds, an agent that has finished `episodes` is held (`hold_finished`) while the
-        slowest trains on, as its one-seed run would have stopped there."""
+    ) -> Callable[[TrainState, jax.Array], tuple[TrainState, dict[str, jax.Array]]]:
+        """`epoch(state, episodes)`: `make_epoch` over the seed axis of `init_seeds`' state (every
+        metric gets it too). With several seeds, an agent that has finished `episodes` (the run's
+        target, () int32) is held (`hold_finished`) while the slowest trains on, as its one-seed
+        run would have stopped there. The target is an argument, not a constant of the program,
+        so a run resumed or repeated with another `--episodes` keeps the compiled epoch."""
         cfg = self.config
         epoch = self.make_epoch(batch_sharding)
-        if cfg.seeds > 1:
-            epoch = hold_finished(epoch, cfg.episodes, cfg.num_envs)
-        return over_seeds(epoch, cfg.seeds, self.seeds_batched)
+        if cfg.seeds == 1:
+            one = over_seeds(epoch, 1)
+            return functools.wraps(epoch)(lambda state, episodes: one(state))
+        seeds_epoch = over_seeds(hold_finished(epoch, cfg.num_envs), cfg.seeds, self.seeds_batched)
+
+        @functools.wraps(epoch)
+        def epoch_of_seeds(state: TrainState, episodes: jax.Array):
+            return seeds_epoch(state, jnp.broadcast_to(episodes, (cfg.seeds,)))
+
+        return epoch_of_seeds
 
 
 def seed_keys(config: TrainConfig) -> jax.Array:
@@ -542,8 +551,9 @@ def over_seeds(fn: Callable, seeds: int, batched: bool = True) -> Callable:
     return one
 
 
-def hold_finished(epoch: Callable, episodes: int, num_envs: int) -> Callable:
-    """One agent's `epoch` that leaves its state as it is once `episodes` episodes have finished.
+def hold_finished(epoch: Callable, num_envs: int) -> Callable:
+    """`(state, episodes) -> (state, metrics)`: one agent's `epoch`, or its state left as it is
+    once `episodes` episodes have finished.
 
     Its metrics then say `train/held` 1 (else 0); those of the state (`episodes`, the success
     rate, ...) are the held state's, and the epoch's means over its steps (losses, rewards) are
@@ -564,7 +574,9 @@ def hold_finished(epoch: Callable, episodes: int, num_envs: int) -> Callable:
         return state, {**metrics, "train/held": jnp.float32(0.0)}
 
     @functools.wraps(epoch)
-    def epoch_or_hold(state: TrainState) -> tuple[TrainState, dict[str, jax.Array]]:
+    def epoch_or_hold(
+        state: TrainState, episodes: jax.Array
+    ) -> tuple[TrainState, dict[str, jax.Array]]:
         return jax.lax.cond(state.stats.finished >= episodes, held, trained, state)
 
     return epoch_or_hold

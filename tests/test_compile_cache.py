@@ -26,7 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 # metrics.csv row stays the last epoch's.
 TINY = [
     "--num-envs", "2",
-    "--episodes", "2",
+    "--seeds", "2",  # the episodes target is then in the epoch program (training.hold_finished)
     "--steps-per-epoch", "20",
     "--batch-size", "8",
     "--eval-episodes", "0",
@@ -52,10 +52,11 @@ def _train(logdir: Path, cache: str, *flags: str) -> dict[str, float]:
 
 def test_second_run_loads_every_program_from_the_cache(tmp_path):
     cache = tmp_path / "cache"
-    first = _train(tmp_path / "a", str(cache))
+    first = _train(tmp_path / "a", str(cache), "--episodes", "2")
     entries = sorted(p.name for p in cache.glob("*-cache"))
     assert any(e.startswith("jit_epoch") for e in entries), entries
-    second = _train(tmp_path / "b", str(cache))
+    # Another target is the same configuration: the epoch takes it as an argument.
+    second = _train(tmp_path / "b", str(cache), "--episodes", "3")
     assert sorted(p.name for p in cache.glob("*-cache")) == entries  # nothing new compiled
     assert second["perf/compile_cache_hits"] >= len(entries) > 0
     assert first["perf/compile_cache_hits"] == 0

@@ -314,16 +314,20 @@ def test_a_seed_that_has_finished_its_episodes_is_held(batched):
     two = dataclasses.replace(PLAIN, config=cfg)
     over = functools.partial(training.over_seeds, seeds=2, batched=batched)
     epoch = jax.jit(over(two.make_epoch()), compiler_options=FAST_COMPILE)
-    hold = training.hold_finished(two.make_epoch(), cfg.episodes, cfg.num_envs)
-    held_epoch = jax.jit(over(hold), compiler_options=FAST_COMPILE)
+    hold = training.hold_finished(two.make_epoch(), cfg.num_envs)
+    held_epoch = CountingJit(over(hold), compiler_options=FAST_COMPILE)
     state = jax.jit(over(two.init), compiler_options=FAST_COMPILE)(training.seed_keys(cfg))
     state, _ = epoch(state)  # the buffer is full: the next epoch updates
     # Seed 3 has finished its episodes, seed 4 not.
     finished = state.stats.finished.at[0].set(cfg.episodes)
     state = state.replace(stats=state.stats.replace(finished=finished))
 
-    after, metrics = held_epoch(state)
+    after, metrics = held_epoch(state, jnp.full((2,), cfg.episodes, jnp.int32))
     np.testing.assert_array_equal(metrics["train/held"], [1.0, 0.0])
+    # The target is an argument: another one holds neither seed, and compiles nothing new.
+    _, more = held_epoch(state, jnp.full((2,), cfg.episodes + 1, jnp.int32))
+    np.testing.assert_array_equal(more["train/held"], [0.0, 0.0])
+    assert held_epoch.traces == 1
     before, held = _leaves(training.select_seed(state, 0)), _leaves(training.select_seed(after, 0))
     changed = [path for path in before if not _bitwise_equal(held[path], before[path])]
     assert not changed, f"the held seed's {changed} changed"
