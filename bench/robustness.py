@@ -297,7 +297,9 @@ def evaluate_runs(
 ) -> None:
     """Score every run of `specs` under every condition of `chosen`, appending to `out` (the
     arguments are `main`'s flags)."""
-    done = {(path, condition) for path, condition, p in done_pairs(out) if p == policy}
+    recorded = done_pairs(out)
+    done = {(path, condition) for path, condition, p in recorded if p == policy}
+    curves_done = {path for path, condition, _ in recorded if condition == "training"}
     out.parent.mkdir(parents=True, exist_ok=True)
     device = jax.devices()[0].device_kind
     with concurrent.futures.ThreadPoolExecutor(max_workers=threads) as pool:
@@ -325,8 +327,7 @@ def evaluate_runs(
                 if status != "0":
                     raise RuntimeError(f"{run.directory}: train.py exited with status {status}")
             record = training_record(run)
-            trained_done = any(k[:2] == (_key(run), "training") for k in done_pairs(out))
-            if record is not None and not trained_done:
+            if record is not None and _key(run) not in curves_done:
                 append(out, record)
             if not todo:
                 continue
