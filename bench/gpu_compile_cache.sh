@@ -20,7 +20,10 @@ which=${1:-all}
 [ "$which" = curl ] || rm -rf "$MJX_REACH_COMPILE_CACHE"
 
 STATE=(--num-envs 64 --episodes 3000 --updates-per-step 64 --checkpoint-every 0)
-CURL=(--pipeline curl --num-envs 64 --checkpoint-every 0)
+# CURL_FLAGS adds to the card's command, e.g. CURL_FLAGS="--curl.update joint
+# --curl.compute-dtype bfloat16" for the faster curl step (docs/PERFORMANCE.md).
+read -r -a curl_flags <<< "${CURL_FLAGS:-}"
+CURL=(--pipeline curl --num-envs 64 --checkpoint-every 0 "${curl_flags[@]}")
 if [ "$which" = batch ]; then
   # Eight curves: more files than a device call brings back, so they travel as one archive,
   # rewritten after each run (a call cut short keeps the runs that finished).

@@ -3,9 +3,11 @@
 # 16 updates of batch 512 per env step) timed and profiled with CURL's two steps, then with the
 # joint step that encodes each view once (CurlConfig.update), in float32 and bfloat16; each
 # epoch's line lands in $OUT/curl_epochs.txt as it is printed. `learn` instead trains the card's
-# command with the joint step, 3 seeds, into $OUT/curl_joint.csv.
-#   bash bench/gpu_curl_update.sh          # about 6 min
-#   bash bench/gpu_curl_update.sh learn    # about 8 min
+# command with the joint step, 3 seeds, into $OUT/curl_joint.csv; `learn-bf16` the same with
+# bf16 encoders (2.16x the default's updates/s on an H100), into $OUT/curl_joint_bf16.csv.
+#   bash bench/gpu_curl_update.sh              # about 6 min
+#   bash bench/gpu_curl_update.sh learn        # about 6 min
+#   bash bench/gpu_curl_update.sh learn-bf16   # about 5 min
 source bench/gpu_setup.sh
 epoch() {  # time limit (s), more pixel_epoch.py flags
   local limit=$1
@@ -23,8 +25,12 @@ case "${1:-epochs}" in
     train_run curl_joint 480 --pipeline curl --num-envs 64 --seeds 3 --curl.update joint \
       --eval-episodes 0
     ;;
+  learn-bf16)
+    train_run curl_joint_bf16 480 --pipeline curl --num-envs 64 --seeds 3 --curl.update joint \
+      --curl.compute-dtype bfloat16 --eval-episodes 0
+    ;;
   *)
-    echo "usage: bash bench/gpu_curl_update.sh [epochs|learn]" >&2
+    echo "usage: bash bench/gpu_curl_update.sh [epochs|learn|learn-bf16]" >&2
     exit 2
     ;;
 esac

@@ -83,6 +83,8 @@ EXTRA_ROWS = (
         ("--pipeline", "boxes", "--true-boxes"), (31.3, 42.7, 55.4), None),
     Row("boxes-offset-truth", "diagnostic: box offset from the true boxes",
         ("--pipeline", "boxes-offset", "--true-boxes"), (31.3, 42.7, 55.4), None),
+    Row("pixel-truth", "diagnostic: the ball's pixel from the true boxes",
+        ("--pipeline", "pixel", "--true-boxes"), (45.2, 78.1, 82.0), (73.1, 82.2, 85.2)),
     Row("image-aug", "not the paper's: raw image, randomly shifted (DrQ)",
         ("--pipeline", "image-aug"), (6.1, 7.1, 6.4), (70.6, 79.9, 81.3)),
 )  # fmt: skip
@@ -99,9 +101,9 @@ class Table1Args:
     """Run the paper's Table 1 (every pipeline x imitation, N seeds) and write it as Markdown."""
 
     cells: tuple[str, ...] = CELLS
-    """Cells to run (default all 20): a row name (the paper's state-sparse, state, boxes, pixel,
-    image, curl; then boxes-offset, boxes-truth, boxes-offset-truth, image-aug), with `+demos`
-    for its imitation cell."""
+    """Cells to run (default all 22): a row name (the paper's state-sparse, state, boxes, pixel,
+    image, curl; then boxes-offset, boxes-truth, boxes-offset-truth, pixel-truth, image-aug),
+    with `+demos` for its imitation cell."""
     seeds: int = 3
     """Independent agents per cell (vmapped in one program)."""
     episodes: int = 3_000

@@ -313,7 +313,8 @@ def test_a_seed_that_has_finished_its_episodes_is_held(batched):
     cfg = dataclasses.replace(PLAIN.config, seed=3, seeds=2)
     two = dataclasses.replace(PLAIN, config=cfg)
     over = functools.partial(training.over_seeds, seeds=2, batched=batched)
-    epoch = jax.jit(over(two.make_epoch()), compiler_options=FAST_COMPILE)
+    # The seed-axis test's program (donation and all), so the compile cache serves it.
+    epoch = jax.jit(over(two.make_epoch()), donate_argnums=0, compiler_options=FAST_COMPILE)
     hold = training.hold_finished(two.make_epoch(), cfg.num_envs)
     held_epoch = CountingJit(over(hold), compiler_options=FAST_COMPILE)
     state = jax.jit(over(two.init), compiler_options=FAST_COMPILE)(training.seed_keys(cfg))
@@ -334,7 +335,7 @@ def test_a_seed_that_has_finished_its_episodes_is_held(batched):
     for key in LOSS_KEYS:  # no steps: no means over them; the other seed's are real
         assert np.isnan(metrics[key][0]) and np.isfinite(metrics[key][1]), key
     assert int(metrics["episodes"][0]) == cfg.episodes
-    # The other seed's epoch is the one it runs without holding.
+    # The other seed's epoch is the one it runs without holding (`state` is donated to it).
     free, _ = epoch(state)
     assert int(training.select_seed(after, 1).agent.step) > 0
     _assert_close_to(training.select_seed(after, 1), training.select_seed(free, 1), "seed 4")
