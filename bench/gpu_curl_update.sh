@@ -5,9 +5,9 @@
 # epoch's line lands in $OUT/curl_epochs.txt as it is printed. `learn` instead trains the card's
 # command with the joint step, 3 seeds, into $OUT/curl_joint.csv; `learn-bf16` the same with
 # bf16 encoders (2.16x the default's updates/s on an H100), into $OUT/curl_joint_bf16.csv.
-#   bash bench/gpu_curl_update.sh              # about 6 min
-#   bash bench/gpu_curl_update.sh learn        # about 6 min
-#   bash bench/gpu_curl_update.sh learn-bf16   # about 5 min
+#   bash bench/gpu_curl_update.sh              # about 4 min on an H100 (measured)
+#   bash bench/gpu_curl_update.sh learn        # at most 8 min (its limit)
+#   bash bench/gpu_curl_update.sh learn-bf16   # at most 8 min (its limit)
 source bench/gpu_setup.sh
 epoch() {  # time limit (s), more pixel_epoch.py flags
   local limit=$1
