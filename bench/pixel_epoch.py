@@ -19,6 +19,8 @@ its device time went: busy share of the wall clock, and the kernels that took mo
     python bench/pixel_epoch.py --pipeline curl --num-envs 64 --epochs D --compute-dtype bfloat16
     python bench/pixel_epoch.py --pipeline curl --num-envs 64 --epochs D --profile /tmp/prof
     python bench/pixel_epoch.py --pipeline curl --num-envs 64 --epochs D --curl-update joint
+    python bench/pixel_epoch.py --pipeline state --num-envs 64 --updates-per-step 64 --steps 50 \
+        --epochs D --profile /tmp/prof     # the state recipe's epoch: its kernels per update
     python bench/pixel_epoch.py --pipeline image --num-envs 4 --batch-size 16 \
         --updates-per-step 2 --steps 10 --image-size 16           # a CPU check of the script
 """
@@ -81,8 +83,11 @@ def kernel_kind(name: str) -> str:
     return "other"
 
 
-def summarise_trace(path: pathlib.Path, wall: float, top: int = 25) -> list[str]:
-    """Lines on the device events of a Perfetto trace: busy time, by kind, the top kernels."""
+def summarise_trace(
+    path: pathlib.Path, wall: float, updates: int | None = None, top: int = 25
+) -> list[str]:
+    """Lines on the device events of a Perfetto trace: busy time, by kind, the top kernels;
+    with `updates` (gradient steps in the traced epoch), the device events per step."""
     events = json.loads(gzip.decompress(path.read_bytes()))["traceEvents"]
     devices = {
         e["pid"]
@@ -112,8 +117,14 @@ def summarise_trace(path: pathlib.Path, wall: float, top: int = 25) -> list[str]
         f"  profile ({path}): {len(kernels):,} device events, mean {total / len(kernels):.1f} us; "
         f"busy {busy / 1e6:.3f} s of the traced epoch's {wall:.3f} s "
         f"({100 * busy / 1e6 / wall:.1f}%)",
-        "  by kind (share of summed event time):",
     ]
+    if updates:
+        lines.append(
+            f"  per gradient step: {len(kernels) / updates:.1f} device events, "
+            f"{total / updates:.1f} us of them, {busy / updates:.1f} us busy, "
+            f"{wall * 1e6 / updates:.1f} us of wall clock"
+        )
+    lines.append("  by kind (share of summed event time):")
     lines += [
         f"    {k:<26} {v / 1e6:8.3f} s {100 * v / total:5.1f}%" for k, v in by_kind.most_common()
     ]
@@ -155,7 +166,12 @@ def warm_sac_config(
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--pipeline", choices=("image", "curl"), default="curl")
+    parser.add_argument(
+        "--pipeline",
+        choices=("image", "curl", "state"),
+        default="curl",
+        help="state: epochs B and D are A and C (time it with --epochs D)",
+    )
     parser.add_argument("--num-envs", type=int, default=64)
     parser.add_argument("--batch-size", type=int, default=512)
     parser.add_argument("--updates-per-step", type=int, default=16)
@@ -232,7 +248,8 @@ def main() -> None:
             line += f" = {steps / t['D']:,.1f} env steps/s, {updates / t['D']:,.1f} updates/s"
         print(line, flush=True)
         if trace is not None:
-            print("\n".join(summarise_trace(trace, traced)), flush=True)
+            updates = args.steps * args.updates_per_step
+            print("\n".join(summarise_trace(trace, traced, updates)), flush=True)
     if set(t) != set("ABCD"):
         return
     parts = {
