@@ -20,8 +20,9 @@ which=${1:-all}
 [ "$which" = curl ] || rm -rf "$MJX_REACH_COMPILE_CACHE"
 
 STATE=(--num-envs 64 --episodes 3000 --updates-per-step 64 --checkpoint-every 0)
-# CURL_FLAGS adds to the card's command, e.g. CURL_FLAGS="--curl.update joint
-# --curl.compute-dtype bfloat16" for the faster curl step (docs/PERFORMANCE.md).
+# CURL_FLAGS adds to the card's command, e.g. CURL_FLAGS="--curl.update separate
+# --curl.compute-dtype float32" for CURL's two steps in float32, the default until 2026-12-24
+# (docs/PERFORMANCE.md).
 read -r -a curl_flags <<< "${CURL_FLAGS:-}"
 CURL=(--pipeline curl --num-envs 64 --checkpoint-every 0 "${curl_flags[@]}")
 if [ "$which" = batch ]; then

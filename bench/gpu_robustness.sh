@@ -125,7 +125,7 @@ case "${1:-}" in
     ;;
   random-asym)
     LABEL=default-trained-asymmetric robustness_run random_asym --randomize default \
-      --asymmetric-critic
+      --asymmetric-critic --curl.update separate
     ;;
   random-image-asym)
     # The lever that learned (one seed: 95% at 2,558 episodes, 99.6% at 3,486): image-aug with a
@@ -161,9 +161,10 @@ case "${1:-}" in
     # (its four neighbours were cut before they kept a curve): LEVERS="asym jitter" picks some.
     stamp "levers: one-seed runs at once under --randomize default: ${LEVERS:-all}"
     runs=(
-      "asym --pipeline curl --asymmetric-critic"
+      # A critic of the true state reads no frames: curl takes CURL's two steps with it.
+      "asym --pipeline curl --asymmetric-critic --curl.update separate"
       "jitter --pipeline curl --curl.colour-jitter 0.2"
-      "jitter_asym --pipeline curl --curl.colour-jitter 0.2 --asymmetric-critic"
+      "jitter_asym --pipeline curl --curl.colour-jitter 0.2 --asymmetric-critic --curl.update separate"
       "image_aug --pipeline image-aug"
       "image_aug_asym --pipeline image-aug --asymmetric-critic"
       # Cloned demos closed the greedy policy's gap where they were tried (docs/RESULTS.md); the

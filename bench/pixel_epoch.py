@@ -16,9 +16,9 @@ more epoch D with `jax.profiler` (a Perfetto trace under DIR; no second compile)
 its device time went: busy share of the wall clock, and the kernels that took most of it.
 
     python bench/pixel_epoch.py --pipeline curl --num-envs 64      # GPU
-    python bench/pixel_epoch.py --pipeline curl --num-envs 64 --epochs D --compute-dtype bfloat16
     python bench/pixel_epoch.py --pipeline curl --num-envs 64 --epochs D --profile /tmp/prof
-    python bench/pixel_epoch.py --pipeline curl --num-envs 64 --epochs D --curl-update joint
+    python bench/pixel_epoch.py --pipeline curl --num-envs 64 --epochs D --curl-update separate \
+        --compute-dtype float32          # CURL's two steps in float32, the default until 2026-12-24
     python bench/pixel_epoch.py --pipeline state --num-envs 64 --updates-per-step 64 --steps 50 \
         --epochs D --profile /tmp/prof     # the state recipe's epoch: its kernels per update
     python bench/pixel_epoch.py --pipeline image --num-envs 4 --batch-size 16 \
@@ -143,8 +143,8 @@ def make_trainer(
     steps: int,
     config: sac.SACConfig,
     env_config: EnvConfig,
-    compute_dtype: str = "float32",
-    curl_update: str = "separate",
+    compute_dtype: str = curl.CurlConfig().compute_dtype,
+    curl_update: str = curl.CurlConfig().update,
 ) -> training.Trainer:
     """The `Trainer` of one epoch of `steps` env steps, as train.py builds it."""
     train_config = training.TrainConfig(pipeline=pipeline, num_envs=num_envs, steps_per_epoch=steps)
@@ -182,13 +182,13 @@ def main() -> None:
     parser.add_argument(
         "--compute-dtype",
         choices=("float32", "bfloat16"),
-        default="float32",
+        default=curl.CurlConfig().compute_dtype,
         help="the curl encoders' compute dtype (CurlConfig.compute_dtype; curl pipeline only)",
     )
     parser.add_argument(
         "--curl-update",
         choices=("separate", "joint"),
-        default="separate",
+        default=curl.CurlConfig().update,
         help="the curl step (CurlConfig.update): CURL's two steps, or one that encodes once",
     )
     parser.add_argument(

@@ -30,12 +30,15 @@ exactly the centre crop of the padded frame, and the ball can be anywhere in the
 `pad=0, crop_size=56` gives CURL's crop from a larger render instead (64 -> 56); the encoder then
 centre-crops whole frames to 56 when acting (`networks.ConvEncoder.crop_size`).
 
-`CurlConfig.update="joint"` instead encodes each view once per step (`sac.encode_once_step`,
-DrQ-v2's order): InfoNCE on the query view's features is added to the critic loss, so one
-backward pass trains the encoder (with the critic's Adam) and W (with CURL's); the actor reads
-the detached features of before the critic step, and for the target the actor and the target
-heads both read the online features of the next frames. 3 forward passes and 1 backward instead
-of 5 and 2.
+That is CURL's own order, `CurlConfig.update="separate"`. The default, `update="joint"`,
+encodes each view once per step (`sac.encode_once_step`, DrQ-v2's order): InfoNCE on the query
+view's features is added to the critic loss, so one backward pass trains the encoder (with the
+critic's Adam) and W (with CURL's); the actor reads the detached features of before the critic
+step, and for the target the actor and the target heads both read the online features of the
+next frames. 3 forward passes and 1 backward instead of 5 and 2. With the default bf16 encoders
+(`CurlConfig.compute_dtype`) the card's epoch ran 2.16x CURL's updates/s on an H100, and its 3
+seeds learned as CURL's order does (docs/PERFORMANCE.md); the policy acts in float32
+(`sac.select_action`).
 
 `CurlConfig.colour_jitter` shifts each view's colours on its own (SimCLR's colour distortion),
 so that under colour randomisation InfoNCE cannot match views by their shared colours.
@@ -92,17 +95,18 @@ class CurlConfig:
     randomisation (`--randomize`) two crops of one frame share its colours while other frames'
     differ, so InfoNCE can tell frames apart by colour alone; jittering each view on its own
     takes that cue away. 0: off (CURL's crops alone)."""
-    update: Literal["separate", "joint"] = "separate"
-    """`separate`: CURL's code, a SAC step then a contrastive Adam step of (encoder, W) on the
-    re-encoded query view. `joint`: one step that encodes each view once (`sac.encode_once_step`,
-    DrQ-v2's order): InfoNCE is added to the critic loss, so the encoder takes one Adam step (the
+    update: Literal["separate", "joint"] = "joint"
+    """`joint` (default): one step that encodes each view once (`sac.encode_once_step`, DrQ-v2's
+    order): InfoNCE is added to the critic loss, so the encoder takes one Adam step (the
     critic's) on both gradients and W its own; the actor reuses the critic's features, and the
     target reads the online encoder's features of the next frames. 3 encoder forward passes and
-    1 backward per step instead of 5 and 2."""
-    compute_dtype: Literal["float32", "bfloat16"] = "float32"
-    """Dtype the encoder's convs and dense layer compute in (all its copies: the critic's, the
-    actor's, the target's and the key encoder); params, LayerNorm, features and every loss stay
-    float32 (`networks.ConvEncoder.compute_dtype`)."""
+    1 backward per step instead of 5 and 2. `separate`: CURL's code, a SAC step then a
+    contrastive Adam step of (encoder, W) on the re-encoded query view."""
+    compute_dtype: Literal["float32", "bfloat16"] = "bfloat16"
+    """Dtype the encoder's convs and dense layer compute in during the updates (all its copies:
+    the critic's, the actor's, the target's and the key encoder); params, LayerNorm, features
+    and every loss stay float32 (`networks.ConvEncoder.compute_dtype`), and the policy acts in
+    float32 (`sac.select_action`). `float32`: the paper's and CURL's arithmetic throughout."""
 
     def __post_init__(self) -> None:
         if self.encoder not in ("paper", "curl"):

@@ -16,6 +16,7 @@ the project.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable, Mapping, Sequence
 
@@ -301,6 +302,25 @@ class ConvEncoder(nn.Module):
         if self.layer_norm_tanh:
             x = jnp.tanh(nn.LayerNorm()(x))
         return x
+
+
+def in_float32(module: nn.Module) -> nn.Module:
+    """`module` with every `compute_dtype` in it (its own and its submodules') set to float32:
+    the same params, the same maths, without bf16's rounding. The policy acts with it
+    (`sac.select_action`), so collecting, evaluating and the NumPy export (`mjx_reach.policy`)
+    compute one function of the weights, whatever dtype the learner's updates use."""
+    updates: dict[str, object] = {}
+    for field in dataclasses.fields(module):
+        value = getattr(module, field.name)
+        if field.name in ("parent", "name"):
+            continue
+        if isinstance(value, nn.Module):
+            cast = in_float32(value)
+            if cast is not value:
+                updates[field.name] = cast
+        elif field.name == "compute_dtype" and value != "float32":
+            updates[field.name] = "float32"
+    return module.clone(**updates) if updates else module
 
 
 class PixelStateEncoder(nn.Module):

@@ -36,6 +36,9 @@ ONE_AGENT_VERSIONS = (2,)
 INIT_DEMO_VERSIONS = (2, 3)
 """Saved when the init recorded the demos: the state has no demo phase, read as one that is
 over."""
+CURL_BEFORE_JOINT = {"update": "separate", "compute_dtype": "float32"}
+"""The `CurlConfig` of runs saved before its `update` and `compute_dtype` fields existed (CURL's
+two steps in float32, the defaults then); a field a saved run lacks is otherwise its default."""
 PIXEL_BUFFER_SIZE = 100_000  # default replay capacity of the pipelines that store frames
 SPARSE_INIT_ALPHA = 0.01  # default initial temperature with a sparse reward
 BC_TARGET_ENTROPY = -18.0  # default entropy target with behaviour cloning: -3 per action dimension
@@ -191,8 +194,9 @@ def trainer_from_json(config: dict[str, Any], run_dir: Path) -> training.Trainer
         config=train_config,
         env_config=build(EnvConfig, config["env"]),
         sac_config=build(sac.SACConfig, config["sac"]),
-        # Runs saved before CURL existed carry no "curl" entry: the default is what they used.
-        curl_config=build(curl.CurlConfig, config.get("curl", {})),
+        # Runs saved before CURL existed carry no "curl" entry, and runs saved before its joint
+        # step and bf16 encoders no such fields: what they used fills them.
+        curl_config=build(curl.CurlConfig, {**CURL_BEFORE_JOINT, **config.get("curl", {})}),
         detector=load_detector(train_config, run_dir),
     )
 

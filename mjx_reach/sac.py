@@ -517,9 +517,13 @@ def select_action(
 ) -> jax.Array:
     """Actions (B, A) in [-1, 1]: a sample of the squashed Gaussian, or tanh(mean).
 
-    `deterministic` is a Python bool (static under `jax.jit`).
+    The actor acts in float32 (`networks.in_float32`) whatever its encoder's `compute_dtype`:
+    bf16 speeds the learner's updates, and one float32 policy is what training collects with,
+    what is evaluated and what `train.py export` writes. `deterministic` is a Python bool
+    (static under `jax.jit`).
     """
-    mean, log_std = state.actor.apply({"params": state.actor_params}, obs)
+    actor = networks.in_float32(state.actor)
+    mean, log_std = actor.apply({"params": state.actor_params}, obs)
     if deterministic:
         return networks.deterministic_action(mean)
     action, _ = networks.sample_tanh_gaussian(key, mean, log_std)

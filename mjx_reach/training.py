@@ -83,7 +83,8 @@ class TrainConfig:
     positions) instead of the frames, and the actor trains its own pixel encoder through its loss
     (and CURL's): the asymmetric actor-critic of Pinto et al. 2018, for randomised frames.
     Training needs the simulator's state; the policy (`export`) still reads frames and joints
-    alone. For the pipelines that learn from frames (image, image-aug, curl)."""
+    alone. For the pipelines that learn from frames (image, image-aug, curl; curl with CURL's
+    two steps, `--curl.update separate`, as the joint step adds InfoNCE to the critic's loss)."""
 
     def __post_init__(self) -> None:
         get_pipeline(self.pipeline)
@@ -239,9 +240,9 @@ class Trainer:
             self.curl_config.check_frames(self.env_config.image_size)
             if cfg.asymmetric_critic and self.curl_config.update == "joint":
                 raise ValueError(
-                    "--curl.update joint (CurlConfig.update) adds InfoNCE to the critic loss, and "
-                    "--asymmetric-critic leaves the critic no pixel encoder: use --curl.update "
-                    "separate with it"
+                    "--curl.update joint (CurlConfig.update, the default) adds InfoNCE to the "
+                    "critic loss, and --asymmetric-critic leaves the critic no pixel encoder: add "
+                    "--curl.update separate (CURL's two steps) with it"
                 )
         if self.env_config.randomize.enabled and not self.pipeline.render:
             raise ValueError(

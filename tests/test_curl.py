@@ -29,7 +29,11 @@ FAST_COMPILE = {"xla_backend_optimization_level": 0}
 
 SIZE = 16  # frame side of every test here
 B = 8
-CURL_CONFIG = curl.CurlConfig(num_filters=8, latent_dim=16)
+# CURL's own two steps in float32, the numerics the tests below check exactly; the default's
+# joint step and bf16 encoders are replaced in where a test is about them.
+CURL_CONFIG = curl.CurlConfig(
+    num_filters=8, latent_dim=16, update="separate", compute_dtype="float32"
+)
 SAC_CONFIG = sac.SACConfig(
     batch_size=B,
     updates_per_step=2,
@@ -427,6 +431,25 @@ def test_bf16_encoders_keep_the_losses_within_1_percent_of_float32(agent_and_cur
     )
     assert not np.array_equal(full, halved)
     np.testing.assert_allclose(halved, full, rtol=BF16_TOLERANCE)
+
+
+def test_the_policy_of_bf16_encoders_acts_in_float32(agent_and_curl):
+    """The default trains its encoders in bf16 (`CurlConfig.compute_dtype`) and acts in float32
+    (`sac.select_action`): the same params act as the float32 network does, to the bit."""
+    agent, _ = agent_and_curl
+    assert (curl.CurlConfig().update, curl.CurlConfig().compute_dtype) == ("joint", "bfloat16")
+    half = dataclasses.replace(CURL_CONFIG, compute_dtype="bfloat16")
+    actor, critic = sac.make_networks(6, agent.config, curl.make_encoder(half))
+    agent16 = agent.replace(actor=actor, critic=critic)
+    obs = _obs(jax.random.key(22))
+    act = _jit(sac.select_action, static_argnums=3)
+    for deterministic in (True, False):
+        np.testing.assert_array_equal(
+            act(agent16, obs, jax.random.key(23), deterministic),
+            act(agent, obs, jax.random.key(23), deterministic),
+        )
+    learner = _jit(lambda a: a.actor.apply({"params": a.actor_params}, obs)[0])
+    assert not np.array_equal(learner(agent16), learner(agent))  # the updates' actor is bf16
 
 
 def test_an_asymmetric_critic_reads_the_state_and_the_actor_trains_the_encoder():

@@ -167,14 +167,22 @@ def test_state_policy_matches_the_jax_actor_and_keeps_joint_ranges(tmp_path, rec
     ("name", "encoder", "layer_norm"),
     [
         ("image", make_image_encoder, False),
-        ("curl", lambda: curl.make_encoder(curl.CurlConfig(num_filters=4, latent_dim=8)), True),
+        (
+            "curl",
+            lambda: curl.make_encoder(
+                curl.CurlConfig(num_filters=4, latent_dim=8, compute_dtype="float32")
+            ),
+            True,
+        ),
+        # The default's bf16 learner: the policy acts in float32 (`sac.select_action`).
+        ("curl", lambda: curl.make_encoder(curl.CurlConfig(num_filters=4, latent_dim=8)), False),
         (
             "curl",
             lambda: curl.make_encoder(curl.CurlConfig(num_filters=4, pad=0, crop_size=28)),
             False,
         ),
     ],
-    ids=["image", "curl-layernorm-actor", "curl-centre-crop"],
+    ids=["image", "curl-layernorm-actor", "curl-bf16-learner", "curl-centre-crop"],
 )
 def test_pixel_policy_matches_the_jax_actor(tmp_path, recorded, name, encoder, layer_norm):
     obs, _, env = recorded

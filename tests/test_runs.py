@@ -7,7 +7,7 @@ import dataclasses
 
 import pytest
 
-from mjx_reach import runs, sac, training
+from mjx_reach import curl, runs, sac, training
 from mjx_reach.env import EnvConfig
 
 
@@ -126,3 +126,15 @@ def test_a_run_saved_before_the_recipes_and_options_reads_back_as_it_was(tmp_pat
     )
     again = runs.trainer_from_json(runs.configs_to_json(trainer), tmp_path)
     assert again == trainer
+    # A curl run saved before the joint step and bf16 encoders became the default took CURL's
+    # two steps in float32; one saved since keeps what it names.
+    old["train"] = {"pipeline": "curl", "num_envs": 64, "seeds": 1}
+    old["curl"] = {"num_filters": 32}
+    before = runs.trainer_from_json(old, tmp_path).curl_config
+    assert (before.update, before.compute_dtype) == ("separate", "float32")
+    old["curl"] = dataclasses.asdict(curl.CurlConfig())
+    saved = runs.trainer_from_json(old, tmp_path).curl_config
+    assert saved == curl.CurlConfig() and (saved.update, saved.compute_dtype) == (
+        "joint",
+        "bfloat16",
+    )
