@@ -9,17 +9,26 @@
 # sweep's reward reaches the start of the episode sooner) and a higher entropy target (the sweep
 # along the ray has to be found by exploring). 3 seeds each (vmapped), five runs at once, so the
 # wall clocks are shared-GPU figures. Each curve into $OUT/pixel_<name>.csv as it trains.
+# RECIPES picks some (default: the first five): u128 is twice the default's updates, asym the
+# default with a critic of the true state (`--asymmetric-critic`: the actor still reads the
+# joints and the ball's pixel alone, the critic the joints, tip and ball positions, so its
+# targets no longer differ with a depth it cannot see).
 #
 # From the repo root on the GPU machine, with .whl carried:   bash bench/gpu_pixel_nodemo_sweep.sh
+#   RECIPES="asym u128" LIMIT=230 bash bench/gpu_pixel_nodemo_sweep.sh
 source bench/gpu_setup.sh
 EPISODES=${EPISODES:-3000}
 LIMIT=${LIMIT:-500}
+RECIPES=${RECIPES:-u64 u32 u16 n3 ent3}
 PIXEL=(--pipeline pixel --true-boxes --num-envs 64 --seeds 3 --episodes "$EPISODES"
   --eval-episodes 0)
+declare -A FLAGS=(
+  [u64]="" [u32]="--updates-per-step 32" [u16]="--updates-per-step 16" [n3]="--n-step 3"
+  [ent3]="--target-entropy -3" [u128]="--updates-per-step 128" [asym]="--asymmetric-critic"
+)
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
-train_run pixel_u64 "$LIMIT" "${PIXEL[@]}" &
-train_run pixel_u32 "$LIMIT" "${PIXEL[@]}" --updates-per-step 32 &
-train_run pixel_u16 "$LIMIT" "${PIXEL[@]}" --updates-per-step 16 &
-train_run pixel_n3 "$LIMIT" "${PIXEL[@]}" --n-step 3 &
-train_run pixel_ent3 "$LIMIT" "${PIXEL[@]}" --target-entropy -3 &
+for recipe in $RECIPES; do
+  # shellcheck disable=SC2086  # the recipe's flags split into words
+  train_run "pixel_$recipe" "$LIMIT" "${PIXEL[@]}" ${FLAGS[$recipe]} &
+done
 wait

@@ -32,6 +32,7 @@ import re
 import shlex
 import subprocess
 import sys
+import textwrap
 import time
 from pathlib import Path
 
@@ -87,6 +88,14 @@ EXTRA_ROWS = (
         ("--pipeline", "pixel", "--true-boxes"), (45.2, 78.1, 82.0), (73.1, 82.2, 85.2)),
     Row("image-aug", "not the paper's: raw image, randomly shifted (DrQ)",
         ("--pipeline", "image-aug"), (6.1, 7.1, 6.4), (70.6, 79.9, 81.3)),
+    Row("pixel-asym", "not the paper's: the ball's pixel, a critic of the true state",
+        ("--pipeline", "pixel", "--asymmetric-critic"), (45.2, 78.1, 82.0), (73.1, 82.2, 85.2),
+        detector=True),
+    Row("pixel-asym-truth", "diagnostic: the ball's pixel from the true boxes, a critic of the "
+        "true state", ("--pipeline", "pixel", "--asymmetric-critic", "--true-boxes"),
+        (45.2, 78.1, 82.0), (73.1, 82.2, 85.2)),
+    Row("boxes-asym", "not the paper's: box distance, a critic of the true state",
+        ("--pipeline", "boxes", "--asymmetric-critic"), (31.3, 42.7, 55.4), None, detector=True),
 )  # fmt: skip
 """Rows that are not the paper's (how each departs from it: docs/RESULTS.md), compared with the
 paper's figures of the row each changes."""
@@ -101,9 +110,9 @@ class Table1Args:
     """Run the paper's Table 1 (every pipeline x imitation, N seeds) and write it as Markdown."""
 
     cells: tuple[str, ...] = CELLS
-    """Cells to run (default all 22): a row name (the paper's state-sparse, state, boxes, pixel,
-    image, curl; then boxes-offset, boxes-truth, boxes-offset-truth, pixel-truth, image-aug),
-    with `+demos` for its imitation cell."""
+    """Cells to run (default all 28): a row name (the paper's state-sparse, state, boxes, pixel,
+    image, curl; then boxes-offset, boxes-truth, boxes-offset-truth, pixel-truth, image-aug,
+    pixel-asym, pixel-asym-truth, boxes-asym), with `+demos` for its imitation cell."""
     seeds: int = 3
     """Independent agents per cell (vmapped in one program)."""
     episodes: int = 3_000
@@ -504,7 +513,7 @@ def _plot(args: Table1Args, results: dict, unfinished: set[str]) -> None:
             style = "-" if finished else "--"
             axes.plot(x, rates.mean(axis=1), style, color=colour, label=label)
             axes.fill_between(x, rates.min(axis=1), rates.max(axis=1), color=colour, alpha=0.2)
-        axes.set_title(row.label, fontsize=9)
+        axes.set_title(textwrap.fill(row.label, 44), fontsize=9)  # long labels on two lines
         axes.set_ylim(-0.02, 1.02)
         axes.set_xlabel("episodes")
         axes.set_ylabel("success rate")

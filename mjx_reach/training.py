@@ -80,11 +80,13 @@ class TrainConfig:
     that needs no `detector` (`detector_obs.DetectorObsEnv`)."""
     asymmetric_critic: bool = False
     """The critic reads the true state (`networks.STATE_KEYS`: joint angles, tip and ball
-    positions) instead of the frames, and the actor trains its own pixel encoder through its loss
-    (and CURL's): the asymmetric actor-critic of Pinto et al. 2018, for randomised frames.
-    Training needs the simulator's state; the policy (`export`) still reads frames and joints
-    alone. For the pipelines that learn from frames (image, image-aug, curl; curl with CURL's
-    two steps, `--curl.update separate`, as the joint step adds InfoNCE to the critic's loss)."""
+    positions) instead of what the actor observes: the asymmetric actor-critic of Pinto et al.
+    2018. Training needs the simulator's state; the policy (`export`) still reads what the
+    pipeline observes. With frames (image, image-aug, curl) the actor trains its own pixel
+    encoder through its loss (and CURL's; curl then with CURL's two steps, `--curl.update
+    separate`, as the joint step adds InfoNCE to the critic's loss): for randomised frames. With
+    a detector (boxes, boxes-offset, pixel), whose observation leaves the ball's depth unseen,
+    the critic's targets no longer differ with what it cannot see (docs/RESULTS.md)."""
 
     def __post_init__(self) -> None:
         get_pipeline(self.pipeline)
@@ -101,11 +103,11 @@ class TrainConfig:
             raise ValueError(
                 f"{_named('demo_fraction')} must be in (0, 1), got {self.demo_fraction}"
             )
-        if self.asymmetric_critic and "pixels" not in get_pipeline(self.pipeline).obs_keys:
+        if self.asymmetric_critic and self.pipeline == "state":
             raise ValueError(
-                f"{_named('asymmetric_critic')} gives the critic the true state in place of the "
-                f"frames: it needs a pipeline that learns from frames (image, image-aug, curl), "
-                f"not {self.pipeline}"
+                f"{_named('asymmetric_critic')} gives the critic the true state in place of what "
+                "the actor observes, and the state pipeline's actor observes it already: use it "
+                "with a pipeline that learns from frames or a detector"
             )
         mode = get_pipeline(self.pipeline).detector_mode
         if self.true_boxes and not mode:

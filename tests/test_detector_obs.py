@@ -190,6 +190,26 @@ def test_true_boxes_replace_the_detector_and_the_frames_in_a_run(tmp_path):
         training.Trainer(config, randomized, SAC_CONFIG)
 
 
+def test_a_detector_run_can_give_its_critic_the_true_state():
+    """`--asymmetric-critic` on a detector pipeline: the critic reads the joints, tip and ball
+    positions, the actor the joints and the ball's pixel alone (what `export` writes)."""
+    config = training.TrainConfig(
+        pipeline="pixel", true_boxes=True, num_envs=NUM_ENVS, asymmetric_critic=True
+    )
+    trainer = training.Trainer(config, ENV_CONFIG, SAC_CONFIG)
+    assert trainer.obs_keys == ("joints", "ball_px", "tip", "target")
+    fresh = jax.eval_shape(trainer.init, jax.random.key(0))
+    # Dense inputs: the actor's 6 joints + 2 pixel coordinates; each critic head's 6 joints, the
+    # tip and ball positions (3 each) and the 6 actions.
+    actor_in = jax.tree.leaves(fresh.agent.actor_params)
+    critic_in = jax.tree.leaves(fresh.agent.critic_params)
+    assert {leaf.shape[-2] for leaf in actor_in if leaf.ndim == 2} >= {8}
+    assert {leaf.shape[-2] for leaf in critic_in if leaf.ndim == 3} >= {18}
+    after, metrics = jax.eval_shape(trainer.make_epoch(), fresh)
+    assert jax.tree.structure(after) == jax.tree.structure(fresh)
+    assert "train/critic_loss" in metrics
+
+
 def test_detector_pipelines_need_a_detector():
     with pytest.raises(ValueError, match="--detector DIR"):
         training.TrainConfig(pipeline="boxes")
