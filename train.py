@@ -126,6 +126,7 @@ def run(ready: launch.Launch, args: cli.TrainArgs, devices: int) -> None:
     config_json = ready.config_json()
     (logdir / "config.json").write_text(json.dumps(config_json, indent=2))
 
+    epoch_program = ready.epoch_program()
     finished = int(state.stats.finished.min())  # the run ends when its slowest seed does
     eval_program = None  # the greedy evaluation's, compiled beside training (a future)
     last = False
@@ -143,7 +144,7 @@ def run(ready: launch.Launch, args: cli.TrainArgs, devices: int) -> None:
     ):
         while finished < cfg.episodes and not signals:
             tick, compiled_before = time.perf_counter(), compilation.compile_stats()
-            state, per_seed = ready.epoch(state, ready.target)
+            state, per_seed = epoch_program(state, ready.target)
             per_seed = {k: np.asarray(v) for k, v in jax.device_get(per_seed).items()}
             compiled = compilation.compile_stats()
             if eval_program is None and args.eval_episodes:  # after the epoch's own compile
@@ -169,8 +170,11 @@ def run(ready: launch.Launch, args: cli.TrainArgs, devices: int) -> None:
                 / seconds
             )
             metrics["perf/wall_clock_s"] = time.perf_counter() - start
-            metrics["perf/compile_s"] = (compiled - compiled_at_start).seconds
-            metrics["perf/compile_cache_hits"] = (compiled - compiled_at_start).cache_hits
+            since_start = compiled - compiled_at_start
+            metrics["perf/compile_s"] = since_start.seconds
+            metrics["perf/compile_trace_s"] = since_start.trace_s
+            metrics["perf/compile_lower_s"] = since_start.lower_s
+            metrics["perf/compile_cache_hits"] = since_start.cache_hits
             metrics["perf/demos_s"] = demos_s
             metrics["perf/learning_s"] = learning_s
             logger.log(int(metrics["env_steps"]), metrics)
@@ -230,8 +234,9 @@ def run(ready: launch.Launch, args: cli.TrainArgs, devices: int) -> None:
         f"final distance {metrics['episode/final_distance']:.3f} m{evaluated}"
     )
     print(
-        f"time: compile {compiled.seconds:.0f} s ({compiled.cache_hits} programs from the "
-        f"compile cache, {compiled.cache_writes} added), demos {demos_s:.0f} s, "
+        f"time: compile {compiled.seconds:.0f} s (tracing {compiled.trace_s:.0f} s, lowering "
+        f"{compiled.lower_s:.0f} s, XLA {compiled.backend_s:.0f} s; {compiled.cache_hits} "
+        f"programs from the compile cache, {compiled.cache_writes} added), demos {demos_s:.0f} s, "
         f"learning {learning_s:.0f} s, evaluation {eval_s:.0f} s"
         + (f" (its program compiled beside training in {eval_compile_s:.0f} s)" if greedy else "")
     )

@@ -6,7 +6,7 @@
 #
 # From the repo root on the GPU machine, with .whl carried (README "Versions"; built by
 # `../shared/device/wheels.sh tyro docstring-parser typeguard tqdm glfw pyopengl absl-py
-# mujoco-studio tensorboardX filelock`):   bash bench/gpu_compile_cache.sh [state|curl|all]
+# mujoco-studio tensorboardX filelock flatbuffers`):   bash bench/gpu_compile_cache.sh [state|curl|all]
 #
 # `batch` instead trades updates for batch size in the state run, drawing the same samples per
 # env step (batch x updates = 32,768): 512 x 64 (the recipe), 1,024 x 32,

@@ -30,12 +30,12 @@ _OFF = ("0", "off", "false", "no")
 CACHE_MAX_BYTES = 4 << 30  # least recently used entries go past this (JAX's own eviction)
 MIN_COMPILE_SECS = 0.5  # programs quicker to compile than this are not worth a disk entry
 
-# JAX's own monitoring events: time spent turning a jitted call into an executable.
-_COMPILE_EVENTS = (
-    "/jax/core/compile/jaxpr_trace_duration",
-    "/jax/core/compile/jaxpr_to_mlir_module_duration",
-    "/jax/core/compile/backend_compile_duration",  # includes reading a persistent cache hit
-)
+# JAX's own monitoring events: time spent turning a jitted call into an executable, by stage.
+_COMPILE_EVENTS = {
+    "/jax/core/compile/jaxpr_trace_duration": "trace_s",
+    "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower_s",
+    "/jax/core/compile/backend_compile_duration": "backend_s",  # or reading a cache hit
+}
 _CACHE_HIT = "/jax/compilation_cache/cache_hits"
 _CACHE_WRITE = "/jax/compilation_cache/cache_misses"  # recorded when a new entry is written
 
@@ -66,24 +66,40 @@ def enable_cache(directory: Path | None = None) -> Path | None:
     return directory
 
 
+def programs_dir() -> Path | None:
+    """Where the lowered programs go (`program_cache`): `programs/` in the compile cache that
+    `enable_cache` turned on; None while it is off."""
+    directory = jax.config.jax_compilation_cache_dir
+    return Path(directory) / "programs" if directory else None
+
+
 @dataclasses.dataclass(frozen=True)
 class CompileStats:
-    """Seconds JAX spent tracing, lowering and compiling (or loading from the persistent cache),
-    and the cache's hits and writes. Subtract two to get what happened between them."""
+    """Seconds JAX spent tracing (Python to jaxpr), lowering (jaxpr to StableHLO) and in the
+    backend (XLA's compile, or loading the executable from the persistent cache), and the
+    cache's hits and writes. Subtract two to get what happened between them. Only the backend's
+    share is what the cache saves: tracing and lowering run again in every process."""
 
-    seconds: float = 0.0
+    trace_s: float = 0.0
+    lower_s: float = 0.0
+    backend_s: float = 0.0
     cache_hits: int = 0
     cache_writes: int = 0
 
+    @property
+    def seconds(self) -> float:
+        """All three stages."""
+        return self.trace_s + self.lower_s + self.backend_s
+
     def __sub__(self, other: CompileStats) -> CompileStats:
         return CompileStats(
-            self.seconds - other.seconds,
-            self.cache_hits - other.cache_hits,
-            self.cache_writes - other.cache_writes,
+            *(getattr(self, f.name) - getattr(other, f.name) for f in dataclasses.fields(self))
         )
 
 
-_totals = {"seconds": 0.0, "cache_hits": 0, "cache_writes": 0}
+_totals: dict[str, float] = {
+    "trace_s": 0.0, "lower_s": 0.0, "backend_s": 0.0, "cache_hits": 0, "cache_writes": 0
+}  # fmt: skip
 _listening = False
 # JAX calls the listeners on the thread that compiles: `in_background`'s thread marks itself,
 # so its compile is not taken for the host loop's (whose epoch times subtract compile seconds).
@@ -96,7 +112,7 @@ def _counted() -> bool:
 
 def _on_duration(event: str, seconds: float, **_: object) -> None:
     if event in _COMPILE_EVENTS and _counted():
-        _totals["seconds"] += seconds
+        _totals[_COMPILE_EVENTS[event]] += seconds
 
 
 def _on_event(event: str, **_: object) -> None:

@@ -9,6 +9,7 @@ epoch. The loop itself (epochs, logs, checkpoints, the progress bar) is the shel
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import time
 from collections.abc import Callable
 from concurrent.futures import Future
@@ -18,7 +19,17 @@ from typing import Any
 import jax
 import numpy as np
 
-from mjx_reach import checkpoint, compilation, curl, evaluation, run_dir, runs, sharding, training
+from mjx_reach import (
+    checkpoint,
+    compilation,
+    curl,
+    evaluation,
+    program_cache,
+    run_dir,
+    runs,
+    sharding,
+    training,
+)
 from mjx_reach.cli import TrainArgs, build_configs
 from mjx_reach.pipelines import get_pipeline
 
@@ -88,6 +99,20 @@ class Launch:
     removed: tuple[Path, ...] = ()
     """The unfinished saves deleted on resume (a run killed while saving leaves them)."""
 
+    def epoch_program(self) -> Epoch:
+        """The epoch as the host loop runs it: its lowered program kept in the compile cache
+        (`program_cache`), so a second run of the configuration skips tracing and lowering it;
+        `epoch` itself where the cache is off or the program cannot be kept."""
+        args = (_with_layout(self.shapes, self.layout), jax.ShapeDtypeStruct((), np.int32))
+        config = runs.configs_to_json(self.trainer)
+        # Not in the program: the seed is the initial state's, the target an argument.
+        config["train"] = {k: v for k, v in config["train"].items() if k not in PROGRAM_FREE}
+        parts = [sorted(config.items(), key=str), _detector_digest(self.trainer)]
+        key = program_cache.program_key("epoch", args, parts)
+        return program_cache.load_or_export(
+            self.epoch, args, compilation.programs_dir(), key, donate_argnums=(0,)
+        )
+
     def init(self) -> training.TrainState:
         """A new run's state (demos recorded), in its layout."""
         init = jax.jit(self.init_seeds, out_shardings=self.layout)
@@ -116,11 +141,7 @@ class Launch:
         when training ends. A future of the compiled program and its compile seconds."""
         key = jax.random.key(evaluation.EVAL_SEED)
         program = evaluation.greedy_program(self.trainer, episodes, key)
-        agents = jax.tree.map(
-            lambda shape, where: jax.ShapeDtypeStruct(shape.shape, shape.dtype, sharding=where),
-            self.shapes.agent,
-            self.layout.agent,
-        )
+        agents = _with_layout(self.shapes.agent, self.layout.agent)
 
         def compile_program() -> Evaluation:
             with jax.set_mesh(self.mesh):  # traced as the host loop's own calls are
@@ -133,6 +154,32 @@ class Launch:
         """Each seed's greedy policy on the episodes of `program` (`compile_evaluation`'s: no
         run trained on them, `train.py eval`'s default ones): host arrays, one value per seed."""
         return {k: np.asarray(v) for k, v in jax.device_get(program(agents)).items()}
+
+
+PROGRAM_FREE = ("seed", "episodes", "detector")
+"""`TrainConfig` fields the epoch's program does not depend on (the detector's path: its weights
+key it, `_detector_digest`)."""
+
+
+def _with_layout(shapes: Any, layout: Any) -> Any:
+    """`shapes` (`jax.ShapeDtypeStruct`s) with the shardings of `layout`."""
+    return jax.tree.map(
+        lambda shape, where: jax.ShapeDtypeStruct(shape.shape, shape.dtype, sharding=where),
+        shapes,
+        layout,
+    )
+
+
+def _detector_digest(trainer: training.Trainer) -> str:
+    """SHA-256 of the detector's config and weights (constants of the env's program); '' for
+    none."""
+    if trainer.detector is None:
+        return ""
+    digest = hashlib.sha256(repr(trainer.detector.model).encode())
+    digest.update(repr(trainer.detector.inference).encode())
+    for leaf in jax.tree.leaves(trainer.detector.params):
+        digest.update(np.asarray(leaf).tobytes())
+    return digest.hexdigest()
 
 
 def default_logdir(args: TrainArgs) -> Path:

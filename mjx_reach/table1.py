@@ -92,10 +92,13 @@ EXTRA_ROWS = (
         ("--pipeline", "pixel", "--asymmetric-critic"), (45.2, 78.1, 82.0), (73.1, 82.2, 85.2),
         detector=True),
     Row("pixel-asym-truth", "diagnostic: the ball's pixel from the true boxes, a critic of the "
-        "true state", ("--pipeline", "pixel", "--asymmetric-critic", "--true-boxes"),
+        "true state", ("--pipeline", "pixel", "--true-boxes", "--asymmetric-critic"),
         (45.2, 78.1, 82.0), (73.1, 82.2, 85.2)),
     Row("boxes-asym", "not the paper's: box distance, a critic of the true state",
         ("--pipeline", "boxes", "--asymmetric-critic"), (31.3, 42.7, 55.4), None, detector=True),
+    Row("boxes-asym-truth", "diagnostic: box distance from the true boxes, a critic of the true "
+        "state", ("--pipeline", "boxes", "--true-boxes", "--asymmetric-critic"),
+        (31.3, 42.7, 55.4), None),
 )  # fmt: skip
 """Rows that are not the paper's (how each departs from it: docs/RESULTS.md), compared with the
 paper's figures of the row each changes."""
@@ -110,9 +113,10 @@ class Table1Args:
     """Run the paper's Table 1 (every pipeline x imitation, N seeds) and write it as Markdown."""
 
     cells: tuple[str, ...] = CELLS
-    """Cells to run (default all 28): a row name (the paper's state-sparse, state, boxes, pixel,
+    """Cells to run (default all 30): a row name (the paper's state-sparse, state, boxes, pixel,
     image, curl; then boxes-offset, boxes-truth, boxes-offset-truth, pixel-truth, image-aug,
-    pixel-asym, pixel-asym-truth, boxes-asym), with `+demos` for its imitation cell."""
+    pixel-asym, pixel-asym-truth, boxes-asym, boxes-asym-truth), with `+demos` for its imitation
+    cell."""
     seeds: int = 3
     """Independent agents per cell (vmapped in one program)."""
     episodes: int = 3_000

@@ -61,6 +61,10 @@ def test_second_run_loads_every_program_from_the_cache(tmp_path):
     assert second["perf/compile_cache_hits"] >= len(entries) > 0
     assert first["perf/compile_cache_hits"] == 0
     assert second["perf/compile_s"] < first["perf/compile_s"]
+    # The epoch's lowered program was kept by the first run (one for both targets) and read
+    # back by the second, which so traced nothing of it (`program_cache`).
+    assert len(list((cache / "programs").glob("epoch-*"))) == 1
+    assert second["perf/compile_trace_s"] < 0.25 * first["perf/compile_trace_s"]
 
 
 def test_no_compile_cache_flag(tmp_path):
