@@ -129,7 +129,10 @@ def _kept_or_fun(
                 file=sys.stderr,
             )
             return fun
-        _write(path, blob, out_tree)
+        try:
+            _write(path, blob, out_tree)
+        except OSError as error:  # a read-only or full cache: this run uses it all the same
+            print(f"note: could not keep {path} ({error})", file=sys.stderr)
         kept = exported, out_tree
     exported, out_tree = kept
 

@@ -102,6 +102,16 @@ def test_a_file_cut_short_is_exported_again(tmp_path):
     assert again == []
 
 
+def test_a_cache_it_cannot_write_to_still_runs_the_program(tmp_path, capsys):
+    blocked = tmp_path / "file"
+    blocked.write_text("not a directory")
+    args = _args()
+    program = program_cache.load_or_export(jax.jit(_step), args, blocked, "step-y")
+    carry = Carry(x=jnp.ones(5), key=jax.random.key(4))
+    assert _equal(program(carry, jnp.float32(1.0)), jax.jit(_step)(carry, jnp.float32(1.0)))
+    assert "could not keep" in capsys.readouterr().err
+
+
 def test_without_a_directory_or_with_a_refused_program_the_function_runs(tmp_path, capsys):
     args = _args()
     plain = jax.jit(_step)
