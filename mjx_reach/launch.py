@@ -103,7 +103,8 @@ class Launch:
         """The epoch as the host loop runs it: its lowered program kept in the compile cache
         (`program_cache`), so a second run of the configuration skips tracing and lowering it;
         `epoch` itself where the cache is off or the program cannot be kept."""
-        args = (_with_layout(self.shapes, self.layout), jax.ShapeDtypeStruct((), np.int32))
+        state = sharding.with_shardings(self.shapes, self.layout)
+        args = (state, jax.ShapeDtypeStruct((), np.int32))
         config = runs.configs_to_json(self.trainer)
         # Not in the program: the seed is the initial state's, the target an argument.
         config["train"] = {k: v for k, v in config["train"].items() if k not in PROGRAM_FREE}
@@ -141,7 +142,7 @@ class Launch:
         when training ends. A future of the compiled program and its compile seconds."""
         key = jax.random.key(evaluation.EVAL_SEED)
         program = evaluation.greedy_program(self.trainer, episodes, key)
-        agents = _with_layout(self.shapes.agent, self.layout.agent)
+        agents = sharding.with_shardings(self.shapes.agent, self.layout.agent)
 
         def compile_program() -> Evaluation:
             with jax.set_mesh(self.mesh):  # traced as the host loop's own calls are
@@ -159,15 +160,6 @@ class Launch:
 PROGRAM_FREE = ("seed", "episodes", "detector")
 """`TrainConfig` fields the epoch's program does not depend on (the detector's path: its weights
 key it, `_detector_digest`)."""
-
-
-def _with_layout(shapes: Any, layout: Any) -> Any:
-    """`shapes` (`jax.ShapeDtypeStruct`s) with the shardings of `layout`."""
-    return jax.tree.map(
-        lambda shape, where: jax.ShapeDtypeStruct(shape.shape, shape.dtype, sharding=where),
-        shapes,
-        layout,
-    )
 
 
 def _detector_digest(trainer: training.Trainer) -> str:

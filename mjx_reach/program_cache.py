@@ -100,12 +100,9 @@ def load_or_export(
     """
     if directory is None or jax.device_count() > 1:
         return fun
-    in_tree = jax.tree.structure(args)
     program: list[Callable[..., Any]] = []
 
     def run(*given: Any) -> Any:
-        if jax.tree.structure(given) != in_tree:
-            raise TypeError(f"{key}: called with other pytrees than it was kept for")
         if not program:
             program.append(_kept_or_fun(fun, args, directory / f"{key}{SUFFIX}", donate_argnums))
         return program[0](*given)
@@ -141,7 +138,15 @@ def _kept_or_fun(
 
     call.__name__ = path.stem.split("-")[0]  # the compile cache's entries say which program
     jitted = jax.jit(call, donate_argnums=donate_argnums)
-    return lambda *given: jax.tree.unflatten(out_tree, jitted(*map(jax.tree.leaves, given)))
+    in_trees = [jax.tree.structure(x) for x in args]
+
+    def run(*given: Any) -> Any:
+        flat = [jax.tree.flatten(x) for x in given]
+        if [tree for _, tree in flat] != in_trees:
+            raise TypeError(f"{path.stem}: called with other pytrees than it was kept for")
+        return jax.tree.unflatten(out_tree, jitted(*(leaves for leaves, _ in flat)))
+
+    return run
 
 
 def _export(fun: Callable[..., Any], args: tuple[Any, ...]) -> tuple[export.Exported, Any]:
