@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import itertools
 import os
 import shutil
 import signal
@@ -259,21 +260,23 @@ def test_unwritable_logdir_is_one_line(capsys, tmp_path, where):
 def test_non_finite_parameters_stop_the_run_and_keep_the_last_good_checkpoint(
     capsys, tmp_path, monkeypatch
 ):
-    """A NaN injected into the actor's parameters at the start of epoch 2 (the losses stay 0:
-    the tiny run never updates, so only the parameter norm can see it)."""
-    make_epoch = training.Trainer.make_epoch
+    """A NaN put into the actor's parameters before epoch 2 (the losses stay 0: the tiny run
+    never updates, so only the parameter norm can see it). Put there by the host, so the epoch
+    stays the tiny run's program, which the suite's compile cache holds."""
+    epoch_program = launch.Launch.epoch_program
 
-    def poisoned(self, *args, **kwargs):
-        epoch = make_epoch(self, *args, **kwargs)
+    def poisoned(self):
+        program, calls = epoch_program(self), itertools.count(1)
 
-        def run(state):
-            bad = state.env_steps >= self.config.steps_per_epoch
-            actor = jax.tree.map(lambda p: jnp.where(bad, jnp.nan, p), state.agent.actor_params)
-            return epoch(state.replace(agent=state.agent.replace(actor_params=actor)))
+        def run(state, target):
+            if next(calls) == 2:  # a product keeps each array's device and sharding
+                actor = jax.tree.map(lambda p: p * jnp.nan, state.agent.actor_params)
+                state = state.replace(agent=state.agent.replace(actor_params=actor))
+            return program(state, target)
 
         return run
 
-    monkeypatch.setattr(training.Trainer, "make_epoch", poisoned)
+    monkeypatch.setattr(launch.Launch, "epoch_program", poisoned)
     logdir = tmp_path / "nan"
     code, _, err = cli(capsys, *TINY, "--logdir", logdir)
 

@@ -5,7 +5,7 @@ its figure.
 
 The run's cells are train.py processes on the CPU test shapes of tests/test_cli.py (2 envs, never
 updating SAC): this checks the runner, not learning. The `state` cell builds test_cli's tiny run's
-programs, which the suite's compile cache (conftest) holds once test_cli has run.
+epoch, which the suite's compile cache (conftest) holds once test_cli has run.
 """
 
 from __future__ import annotations
@@ -26,10 +26,12 @@ import tyro
 from mjx_reach import cli, table1
 
 ROOT = Path(__file__).resolve().parents[1]
-# test_cli's TINY flags, its greedy evaluation of 2 episodes and its replay of 1,000 included.
+# test_cli's TINY flags, its replay of 1,000 included, so the `state` cell's epoch is its tiny
+# run's; no greedy evaluation: its program would be the `state-sparse` cell's largest compile, and
+# the table's reading of an evaluation row is test_training_time_sums_every_process_of_a_resumed_run.
 TINY = (
     "--steps-per-epoch 50 --batch-size 8 --updates-per-step 1 --checkpoint-every 1 "
-    "--eval-episodes 2 --buffer-size 1000"
+    "--eval-episodes 0 --buffer-size 1000"
 )
 
 
@@ -98,7 +100,6 @@ def test_cut_short_table_resumes_only_the_missing_cells(tmp_path):
     assert (tmp_path / "cells" / "state-sparse" / table1.RESULT).exists()
     assert "table1: state:" not in done.stdout  # not started again
     assert first_result.read_bytes() == kept
-    # The metrics' last row is the greedy evaluation's, which has no wall clock of its own.
     assert math.isfinite(json.loads(kept)["train_wall_clock_s"])
     doc = (tmp_path / "TABLE1.md").read_text()
     rows = [line for line in doc.splitlines() if line.startswith("| ") and "paper 10k" not in line]

@@ -289,17 +289,33 @@ def _assert_close_to(actual: training.TrainState, expected: training.TrainState,
     return worst
 
 
+TWO = dataclasses.replace(PLAIN, config=dataclasses.replace(PLAIN.config, seed=3, seeds=2))
+
+
+@functools.cache
+def _two_seeds(batched: bool) -> tuple[Callable, CountingJit]:
+    """A 2-seed run's init and epoch as train.py's (`Trainer.make_seeds_epoch`: each seed held
+    once it has finished the episodes target, an argument per seed), vmapped or one seed after
+    the other: compiled once per mode for both seed-axis tests below."""
+    over = functools.partial(training.over_seeds, seeds=2, batched=batched)
+    init = jax.jit(over(TWO.init), compiler_options=FAST_COMPILE)
+    hold = training.hold_finished(TWO.make_epoch(), TWO.config.num_envs)
+    return init, CountingJit(over(hold), compiler_options=FAST_COMPILE)
+
+
+def _targets(episodes: int) -> jax.Array:
+    return jnp.full((2,), episodes, jnp.int32)
+
+
 @pytest.mark.parametrize("batched", [True, False], ids=["vmap", "one-by-one"])
 def test_seed_axis_agent_k_is_the_one_seed_run(plain, batched):
-    two = dataclasses.replace(PLAIN, config=dataclasses.replace(PLAIN.config, seed=3, seeds=2))
-    assert two.seeds_batched  # a state learner; the frame learners run one by one
-    over = functools.partial(training.over_seeds, seeds=2, batched=batched)
-    init = jax.jit(over(two.init), compiler_options=FAST_COMPILE)
-    epoch = jax.jit(over(two.make_epoch()), donate_argnums=0, compiler_options=FAST_COMPILE)
-    state = init(training.seed_keys(two.config))
+    assert TWO.seeds_batched  # a state learner; the frame learners run one by one
+    init, epoch = _two_seeds(batched)
+    state = init(training.seed_keys(TWO.config))
     for _ in range(3):  # the first epoch fills the buffer, the next two update
-        state, metrics = epoch(state)
+        state, metrics = epoch(state, _targets(TWO.config.episodes))
     assert metrics["episode/success_rate"].shape == (2,)
+    np.testing.assert_array_equal(metrics["train/held"], [0.0, 0.0])
 
     for k, seed in enumerate((3, 4)):
         alone, _ = plain.run(plain.init(jax.random.key(seed)), epochs=3)
@@ -310,33 +326,26 @@ def test_seed_axis_agent_k_is_the_one_seed_run(plain, batched):
 
 @pytest.mark.parametrize("batched", [True, False], ids=["vmap", "one-by-one"])
 def test_a_seed_that_has_finished_its_episodes_is_held(batched):
-    cfg = dataclasses.replace(PLAIN.config, seed=3, seeds=2)
-    two = dataclasses.replace(PLAIN, config=cfg)
-    over = functools.partial(training.over_seeds, seeds=2, batched=batched)
-    # The seed-axis test's program (donation and all), so the compile cache serves it.
-    epoch = jax.jit(over(two.make_epoch()), donate_argnums=0, compiler_options=FAST_COMPILE)
-    hold = training.hold_finished(two.make_epoch(), cfg.num_envs)
-    held_epoch = CountingJit(over(hold), compiler_options=FAST_COMPILE)
-    state = jax.jit(over(two.init), compiler_options=FAST_COMPILE)(training.seed_keys(cfg))
-    state, _ = epoch(state)  # the buffer is full: the next epoch updates
-    # Seed 3 has finished its episodes, seed 4 not.
+    cfg = TWO.config
+    init, epoch = _two_seeds(batched)
+    state, _ = epoch(init(training.seed_keys(cfg)), _targets(cfg.episodes))
+    # The buffer is full: the next epoch updates. Seed 3 has finished its episodes, seed 4 not.
     finished = state.stats.finished.at[0].set(cfg.episodes)
     state = state.replace(stats=state.stats.replace(finished=finished))
 
-    after, metrics = held_epoch(state, jnp.full((2,), cfg.episodes, jnp.int32))
+    after, metrics = epoch(state, _targets(cfg.episodes))
     np.testing.assert_array_equal(metrics["train/held"], [1.0, 0.0])
     # The target is an argument: another one holds neither seed, and compiles nothing new.
-    _, more = held_epoch(state, jnp.full((2,), cfg.episodes + 1, jnp.int32))
+    free, more = epoch(state, _targets(cfg.episodes + 1))
     np.testing.assert_array_equal(more["train/held"], [0.0, 0.0])
-    assert held_epoch.traces == 1
+    assert epoch.traces == 1
     before, held = _leaves(training.select_seed(state, 0)), _leaves(training.select_seed(after, 0))
     changed = [path for path in before if not _bitwise_equal(held[path], before[path])]
     assert not changed, f"the held seed's {changed} changed"
     for key in LOSS_KEYS:  # no steps: no means over them; the other seed's are real
         assert np.isnan(metrics[key][0]) and np.isfinite(metrics[key][1]), key
     assert int(metrics["episodes"][0]) == cfg.episodes
-    # The other seed's epoch is the one it runs without holding (`state` is donated to it).
-    free, _ = epoch(state)
+    # The other seed's epoch is the one it runs where neither is held.
     assert int(training.select_seed(after, 1).agent.step) > 0
     _assert_close_to(training.select_seed(after, 1), training.select_seed(free, 1), "seed 4")
 
