@@ -27,8 +27,8 @@ from mjx_reach import cli, table1
 
 ROOT = Path(__file__).resolve().parents[1]
 # test_cli's TINY flags, its replay of 1,000 included, so the `state` cell's epoch is its tiny
-# run's; no greedy evaluation: its program would be the `state-sparse` cell's largest compile, and
-# the table's reading of an evaluation row is test_training_time_sums_every_process_of_a_resumed_run.
+# run's. No greedy evaluation: its program would be the `state-sparse` cell's largest compile
+# (the table's reading of an evaluation row: test_training_time_sums_every_process_of_a_resumed_run)
 TINY = (
     "--steps-per-epoch 50 --batch-size 8 --updates-per-step 1 --checkpoint-every 1 "
     "--eval-episodes 0 --buffer-size 1000"
