@@ -362,7 +362,7 @@ def milestone_rates(counts: np.ndarray, rates: np.ndarray, episodes: int) -> lis
 
 def partial_result(cell_dir: Path, episodes: int) -> dict | None:
     """What a cell cut short before its end has logged (its milestones so far, its last
-    figure); None if it logged no epoch."""
+    figure) and its command; None if it logged no epoch."""
     path = cell_dir / RUN / logs.CSV_NAME
     if not path.exists():
         return None
@@ -374,7 +374,9 @@ def partial_result(cell_dir: Path, episodes: int) -> dict | None:
     if not logged.any():
         return None
     counts, rates = counts[logged], rates[logged]
+    command = cell_dir / "command.txt"
     return {
+        "command": command.read_text().strip() if command.exists() else None,
         "at": milestone_rates(counts, rates, episodes),
         "last_episodes": (float(counts[-1].min()), float(counts[-1].max())),
         "last": rates[-1].tolist(),
@@ -486,7 +488,11 @@ def write_report(args: Table1Args) -> None:
         "cell's run directory holds its `command.txt` and `train.log`):",
         "",
     ]
-    lines += [f"- `{cell}`: `{results[cell]['command']}`" for cell in CELLS if cell in results]
+    for cell in CELLS:
+        if cell in results:
+            lines.append(f"- `{cell}`: `{results[cell]['command']}`")
+        elif partials.get(cell, {}).get("command"):
+            lines.append(f"- `{cell}` (unfinished): `{partials[cell]['command']}`")
     lines += ["", f"![success over episodes, a panel per row]({args.figure.name})", ""]
     args.doc.parent.mkdir(parents=True, exist_ok=True)
     args.doc.write_text("\n".join(lines))

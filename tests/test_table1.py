@@ -121,6 +121,7 @@ def test_an_unfinished_cell_shows_what_it_reached(tmp_path):
     run = tmp_path / "cells" / "curl" / table1.RUN
     run.mkdir(parents=True)
     (run.parent / "train.log").write_text("train.py: curl on 1 x gpu (NVIDIA H200)\n")
+    (run.parent / "command.txt").write_text("python train.py --pipeline curl --seeds 2\n")
     header = "step,episodes,episodes/seed0,episodes/seed1,episode/success_rate,"
     header += "episode/success_rate/seed0,episode/success_rate/seed1,perf/wall_clock_s"
     rows = ["1,1000,900,1100,0.15,0.1,0.2,10", "2,2050,2100,2000,0.6,0.5,0.7,20"]
@@ -136,6 +137,9 @@ def test_an_unfinished_cell_shows_what_it_reached(tmp_path):
     assert cells[2:5] == ["35.0% (20.0-50.0)", "60.0% (50.0-70.0)", ""]
     assert cells[8] == "unfinished: 70.0% (60.0-80.0) at 2,400-2,500"
     assert cells[10:] == ["30 s so far", "NVIDIA H200"]
+    assert (
+        "- `curl` (unfinished): `python train.py --pipeline curl --seeds 2`" in args.doc.read_text()
+    )
 
 
 def test_the_figure_puts_every_seed_on_its_own_episodes():
