@@ -86,7 +86,8 @@ class TrainArgs:
     ray): their measured recipe, with the entropy target it implies (see --target-entropy)."""
     n_step: int | None = None
     """Rewards summed before the critic target bootstraps (n-step returns, cut at an episode's
-    end); default the preset's 1, SAC's one-step target."""
+    end); default the preset's 1, SAC's one-step target, except 3 for boxes (its measured
+    recipe: docs/RESULTS.md)."""
     backup_entropy: bool | None = None
     """Entropy bonus in the critic target; default on, except off for --reward sparse (a sparse
     reward with termination on success cannot outweigh the bonus the agent loses by ending)."""

@@ -16,7 +16,8 @@ pipeline's demos sweep the ball's camera ray (`expert.ExpertConfig.aim`): its ob
 the ray, not the depth. The boxes pipeline's distances do not fix the ray either, but its demos
 sweep it too: measured, cloning them lifts it where the straight reach's demos lowered it.
 Their critic reads the true state by default (`Pipeline.asymmetric_critic`), the actor still
-what the paper's pipeline observes: measured, it lifts both (docs/RESULTS.md).
+what the paper's pipeline observes: measured, it lifts both (docs/RESULTS.md); `boxes` also
+learns from 3-step returns by default (`Pipeline.n_step`).
 
 Two are not the paper's, each one well-known change to one of its pipelines (docs/RESULTS.md):
 `boxes-offset` is `boxes` with the signed head-to-ball offset (dx, dy) in place of the bare
@@ -75,6 +76,13 @@ class Pipeline:
     on where it was measured to lift the pipeline. For `boxes` and `pixel` on one H200, 3 seeds
     at 3,000 episodes: 12.3% -> 37.4% and 68.5% -> 85.5% without demos, 17.9% -> 50.4% and
     98.2% -> 99.4% with them (docs/TABLE1.md). Not measured for `boxes-offset`."""
+    n_step: int = 1
+    """Rewards summed before the critic target bootstraps by default (`SACConfig.n_step`; the
+    CLI's `--n-step` overrides it): 3 for `boxes`, where on the true boxes (one H200, 3 seeds,
+    a critic of the true state) it lifted success at 2,000 episodes from 21.9% to 40.8%, every
+    seed above every one-step seed (docs/RESULTS.md). A bare distance says how far the head is
+    from the ball, not which way; a longer return carries the reward further back. Not measured
+    for the other pipelines."""
     shift: int = 0
     """DrQ's random shift (Kostrikov, Yarats, Fergus 2020): every replay batch's frames (obs
     and next obs, each its own offset) are edge-padded by `shift` px and cropped back to their
@@ -96,7 +104,9 @@ def make_image_encoder() -> networks.PixelStateEncoder:
     )
 
 
-def detector_pipeline(name: str, mode: str, key: str, asymmetric_critic: bool) -> Pipeline:
+def detector_pipeline(
+    name: str, mode: str, key: str, asymmetric_critic: bool, n_step: int = 1
+) -> Pipeline:
     """A detector pipeline: the joint angles and the detector's `key` entry, concatenated; its
     demos sweep the ball's camera ray and are cloned."""
     keys = ("joints", key)
@@ -109,6 +119,7 @@ def detector_pipeline(name: str, mode: str, key: str, asymmetric_critic: bool) -
         demo_aim="ray",
         clone_demos=True,
         asymmetric_critic=asymmetric_critic,
+        n_step=n_step,
     )
 
 
@@ -140,7 +151,7 @@ PIPELINES: dict[str, Pipeline] = {
         share_encoder=True,
         contrastive=True,
     ),
-    "boxes": detector_pipeline("boxes", "boxes", "boxes", asymmetric_critic=True),
+    "boxes": detector_pipeline("boxes", "boxes", "boxes", asymmetric_critic=True, n_step=3),
     "boxes-offset": detector_pipeline("boxes-offset", "offset", "offsets", asymmetric_critic=False),
     "pixel": detector_pipeline("pixel", "pixel", "ball_px", asymmetric_critic=True),
 }

@@ -96,6 +96,7 @@ def sac_config(
     - a sparse reward: `init_alpha` 0.01 and no entropy backup (its reward of 1 per success is
       100x smaller than the continuous bonus; at 0.2 the entropy term outweighs it for the whole
       run, and the bonus lost by ending an episode outweighs the reward);
+    - `Pipeline.n_step` where it is not 1 (`boxes`: 3-step returns);
     - a pipeline that clones its demos (`Pipeline.clone_demos`: `state` and the detector
       pipelines, whose demos sweep the ball's camera ray) with `separate_demos`: `bc_weight` 10
       (cloning took `pixel` from 51.6% to 98.7% at 3,000 episodes; on a CPU, sparse `state`
@@ -124,6 +125,8 @@ def sac_config(
     defaults: dict[str, Any] = {}
     if reward == "sparse":
         defaults.update(init_alpha=SPARSE_INIT_ALPHA, backup_entropy=False)
+    if pipe.n_step != 1:
+        defaults["n_step"] = pipe.n_step
     if pipe.clone_demos and separate_demos:
         defaults["bc_weight"] = DEMO_BC_WEIGHT
     if given.get("bc_weight", defaults.get("bc_weight")):

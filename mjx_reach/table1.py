@@ -16,10 +16,10 @@ its figure are rewritten from every finished cell, and from what the unfinished 
 
 The rows carry no recipe flags: each pipeline's measured recipe is train.py's default
 (`runs.sac_config`, `runs.demo_fraction`, `runs.asymmetric_critic`). The paper's 12 cells come
-first (its pipelines at those defaults: for `boxes` and `pixel` a critic of the true state, a
-departure from its recipe); the rows after them (`EXTRA_ROWS`) sit beside the paper's figures of
-the row each changes: `boxes-paper-critic` and `pixel-paper-critic` are the paper's recipe
-exactly, the others depart from it.
+first (its pipelines at those defaults: for `boxes` and `pixel` a critic of the true state, and
+for `boxes` 3-step returns, departures from its recipe); the rows after them (`EXTRA_ROWS`) sit
+beside the paper's figures of the row each changes: `boxes-paper-critic` and
+`pixel-paper-critic` are the paper's recipe exactly, the others depart from it.
 
 Success is counted as the paper does (the share of successes in the last 1,000 training
 episodes, sampled policy), read per seed where each seed's episode count first reaches 1/3, 2/3
@@ -81,9 +81,12 @@ PAPER_ROWS = (
     Row("curl", "raw image + CURL", ("--pipeline", "curl"), (1.4, 0.7, 2.1), (91.2, 97.6, 98.3)),
 )  # fmt: skip
 EXTRA_ROWS = (
-    Row("boxes-paper-critic", "the paper's critic: box distance, critic reading what the actor "
-        "does", ("--pipeline", "boxes", "--asymmetric-critic", "False"), (31.3, 42.7, 55.4), None,
-        detector=True),
+    Row("boxes-paper-critic", "the paper's recipe: box distance, critic reading what the actor "
+        "does, one-step returns",
+        ("--pipeline", "boxes", "--asymmetric-critic", "False", "--n-step", "1"),
+        (31.3, 42.7, 55.4), None, detector=True),
+    Row("boxes-1step", "box distance, one-step returns (the paper's) with a critic of the state",
+        ("--pipeline", "boxes", "--n-step", "1"), (31.3, 42.7, 55.4), None, detector=True),
     Row("pixel-paper-critic", "the paper's critic: the ball's pixel, critic reading what the "
         "actor does", ("--pipeline", "pixel", "--asymmetric-critic", "False"), (45.2, 78.1, 82.0),
         (73.1, 82.2, 85.2), detector=True),
@@ -91,9 +94,11 @@ EXTRA_ROWS = (
         ("--pipeline", "boxes-offset"), (31.3, 42.7, 55.4), None, detector=True),
     Row("boxes-truth", "diagnostic: box distance from the true boxes",
         ("--pipeline", "boxes", "--true-boxes"), (31.3, 42.7, 55.4), None),
+    Row("boxes-truth-1step", "diagnostic: box distance from the true boxes, one-step returns",
+        ("--pipeline", "boxes", "--true-boxes", "--n-step", "1"), (31.3, 42.7, 55.4), None),
     Row("boxes-truth-paper-critic", "diagnostic: box distance from the true boxes, the paper's "
-        "critic", ("--pipeline", "boxes", "--true-boxes", "--asymmetric-critic", "False"),
-        (31.3, 42.7, 55.4), None),
+        "recipe", ("--pipeline", "boxes", "--true-boxes", "--asymmetric-critic", "False",
+        "--n-step", "1"), (31.3, 42.7, 55.4), None),
     Row("boxes-offset-truth", "diagnostic: box offset from the true boxes",
         ("--pipeline", "boxes-offset", "--true-boxes"), (31.3, 42.7, 55.4), None),
     Row("pixel-truth", "diagnostic: the ball's pixel from the true boxes",
@@ -106,10 +111,11 @@ EXTRA_ROWS = (
 )  # fmt: skip
 """Rows beside the paper's, compared with the paper's figures of the row each changes.
 `boxes` and `pixel` train with a critic of the true state by default
-(`pipelines.Pipeline.asymmetric_critic`), so their paper rows do too; the `-paper-critic` rows
-are the paper's own critic, which reads what the actor observes (`boxes-paper-critic` and
-`pixel-paper-critic` are its recipe exactly). The others depart from it (how:
-docs/RESULTS.md)."""
+(`pipelines.Pipeline.asymmetric_critic`), and `boxes` from 3-step returns (`Pipeline.n_step`),
+so their paper rows do too; the `-paper-critic` rows are the paper's own critic, which reads
+what the actor observes, and for `boxes` its one-step returns (`boxes-paper-critic` and
+`pixel-paper-critic` are its recipe exactly); the `-1step` rows are `boxes` with the critic of
+the state but the paper's one-step returns. The others depart from it (how: docs/RESULTS.md)."""
 ROWS = PAPER_ROWS + EXTRA_ROWS
 DEMO_FLAGS = ("--demo-mode", "separate")
 """With demonstrations: their own buffer, a fixed share of every batch (docs/RESULTS.md)."""
@@ -122,9 +128,9 @@ class Table1Args:
 
     cells: tuple[str, ...] = CELLS
     """Cells to run (default all 30): a row name (the paper's state-sparse, state, boxes, pixel,
-    image, curl; then boxes-paper-critic, pixel-paper-critic, boxes-offset, boxes-truth,
-    boxes-truth-paper-critic, boxes-offset-truth, pixel-truth, pixel-truth-paper-critic,
-    image-aug), with `+demos` for its imitation cell."""
+    image, curl; then boxes-paper-critic, boxes-1step, pixel-paper-critic, boxes-offset,
+    boxes-truth, boxes-truth-1step, boxes-truth-paper-critic, boxes-offset-truth, pixel-truth,
+    pixel-truth-paper-critic, image-aug), with `+demos` for its imitation cell."""
     seeds: int = 3
     """Independent agents per cell (vmapped in one program)."""
     episodes: int = 3_000

@@ -213,6 +213,23 @@ def test_the_critic_reads_the_true_state_by_default_where_measured(argv, asymmet
     assert build_configs(args)[0].asymmetric_critic is asymmetric
 
 
+@pytest.mark.parametrize(
+    ("argv", "n_step"),
+    [
+        (["--pipeline", "boxes", "--detector", "det"], 3),  # the measured recipe
+        (["--pipeline", "boxes", "--true-boxes", "--preset", "gpu"], 3),
+        (["--pipeline", "boxes", "--true-boxes", "--n-step", "1"], 1),
+        (["--pipeline", "boxes-offset", "--true-boxes"], 1),  # not measured there
+        (["--pipeline", "pixel", "--detector", "det"], 1),
+        (["--pipeline", "curl", "--n-step", "2"], 2),
+        ([], 1),
+    ],
+)
+def test_boxes_learns_from_three_step_returns_by_default(argv, n_step):
+    args = tyro.cli(TrainArgs, args=argv)
+    assert build_configs(args)[2].n_step == n_step
+
+
 def test_randomize_flags_give_the_env_its_ranges():
     args = TrainArgs(TrainFlags(pipeline="curl"), randomize="default", randomize_scale=1.5)
     _, env_config, _ = build_configs(args)

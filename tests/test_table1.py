@@ -52,7 +52,10 @@ def test_every_cell_is_a_command_train_py_accepts():
         assert run.true_boxes == ("-truth" in row.name)
         # The paper's critic is named where the pipeline's default is a critic of the state.
         assert (run.asymmetric_critic is False) == row.name.endswith("-paper-critic")
-        # No recipe flags: each is train.py's default for the cell's pipeline and reward.
+        # Boxes' one-step returns are named where its default is three.
+        one_step = row.name.endswith(("-paper-critic", "-1step")) and "boxes-" in row.name
+        assert ("--n-step" in command) == one_step
+        # No other recipe flags: each is train.py's default for the cell's pipeline and reward.
         recipe = ("--updates-per-step", "--demo-fraction", "--bc-weight", "--target-entropy")
         assert not set(command) & set(recipe)
     assert table1.CELLS[: 2 * len(table1.PAPER_ROWS)] == tuple(
