@@ -13,6 +13,12 @@
 # 2,048 x 16 and 4,096 x 8, seeds 0 and 1 each (seed 1's run loads seed 0's programs from the
 # cache, so it is the warm-cache figure). Where a small learner's step is bound by kernel
 # launches, a larger batch costs little more per update, and fewer updates cut learning time.
+#
+# `envs` keeps the state recipe's updates per env step and steps more envs each time
+# (ENVS="128x64 256x64 512x64 256x32": envs x updates per env step, one seed each, ENVS_LIMIT s
+# a run, default 110): the learner's step, not the envs, sets an env step's time (13.5 ms at
+# 64 x 64, 64 updates of 0.21 ms), so more envs bring more episodes a second, at fewer updates
+# per transition. Whether the episodes to 95% grow slower than the envs is what it measures.
 source bench/gpu_setup.sh
 # Kept across device calls on a warm machine: runs/ is ignored by git, so it stays there.
 export MJX_REACH_COMPILE_CACHE=$PWD/runs/compile_cache
@@ -25,23 +31,42 @@ STATE=(--num-envs 64 --episodes 3000 --updates-per-step 64 --checkpoint-every 0)
 # (docs/PERFORMANCE.md).
 read -r -a curl_flags <<< "${CURL_FLAGS:-}"
 CURL=(--pipeline curl --num-envs 64 --checkpoint-every 0 "${curl_flags[@]}")
+sweep() {  # archive name, time limit (s) a run, then one "run name|train.py flags" per run
+  # Each run alone on the GPU. More curves than a device call brings back, so they travel as one
+  # archive, rewritten after each run (a call cut short keeps the runs that finished).
+  local archive=$1 limit=$2 spec name flags
+  shift 2
+  mkdir -p "/tmp/r/$archive"
+  for spec in "$@"; do
+    name=${spec%%|*}
+    read -r -a flags <<< "${spec#*|}"
+    timed "$name" "$limit" "${flags[@]}" --checkpoint-every 0 --eval-episodes 0 \
+      --logdir "/tmp/r/$name"
+    mv "$OUT/$name.csv" "/tmp/r/$archive/" 2>/dev/null
+    cp "$OUT/times.txt" "/tmp/r/$archive/"
+    tar czf "$OUT/$archive.tgz" -C "/tmp/r/$archive" .
+  done
+  python3 bench/time_to_success.py "/tmp/r/$archive" | tee -a "$OUT/logs.txt"
+}
 if [ "$which" = batch ]; then
-  # Eight curves: more files than a device call brings back, so they travel as one archive,
-  # rewritten after each run (a call cut short keeps the runs that finished).
-  mkdir -p /tmp/r/batch
-  for spec in "512 64" "1024 32" "2048 16" "4096 8"; do
-    read -r batch updates <<< "$spec"
+  specs=()
+  for spec in 512x64 1024x32 2048x16 4096x8; do
+    batch=${spec%x*} updates=${spec#*x}
     for seed in 0 1; do
-      name=state_b${batch}_u${updates}_s$seed
-      timed "$name" 120 --num-envs 64 --episodes 3000 --batch-size "$batch" \
-        --updates-per-step "$updates" --seed "$seed" --checkpoint-every 0 --eval-episodes 0 \
-        --logdir "/tmp/r/$name"
-      mv "$OUT/$name.csv" /tmp/r/batch/ 2>/dev/null
-      cp "$OUT/times.txt" /tmp/r/batch/
-      tar czf "$OUT/state_batch.tgz" -C /tmp/r/batch .
+      flags="--num-envs 64 --episodes 3000 --batch-size $batch --updates-per-step $updates"
+      specs+=("state_b${batch}_u${updates}_s$seed|$flags --seed $seed")
     done
   done
-  python3 bench/time_to_success.py /tmp/r/batch | tee -a "$OUT/logs.txt"
+  sweep state_batch 120 "${specs[@]}"
+  exit
+fi
+if [ "$which" = envs ]; then
+  specs=()
+  for spec in ${ENVS:-128x64 256x64 512x64 256x32}; do
+    envs=${spec%x*} updates=${spec#*x}
+    specs+=("state_e${envs}_u${updates}|--num-envs $envs --episodes 8000 --updates-per-step $updates")
+  done
+  sweep state_envs "${ENVS_LIMIT:-110}" "${specs[@]}"
   exit
 fi
 if [ "$which" != curl ]; then
