@@ -25,7 +25,12 @@ export MJX_REACH_COMPILE_CACHE=$PWD/runs/compile_cache
 which=${1:-all}
 [ "$which" = curl ] || rm -rf "$MJX_REACH_COMPILE_CACHE"
 
-STATE=(--num-envs 64 --episodes 3000 --updates-per-step 64 --checkpoint-every 0)
+# --eval-episodes 1024: the run keeps the greedy program of the evaluation below
+# (`launch.greedy_program`, keyed by its episodes), so `train.py eval` reads it back; at the
+# default 256 the 1,024-episode evaluation traced and compiled its own (49 s, then 19 s warm, on
+# the H200 of 2026-12-25).
+STATE=(--num-envs 64 --episodes 3000 --updates-per-step 64 --checkpoint-every 0
+  --eval-episodes 1024)
 # CURL_FLAGS adds to the card's command, e.g. CURL_FLAGS="--curl.update separate
 # --curl.compute-dtype float32" for CURL's two steps in float32, the default until 2026-12-24
 # (docs/PERFORMANCE.md).
@@ -72,6 +77,7 @@ fi
 if [ "$which" != curl ]; then
   timed state_cold 150 "${STATE[@]}" --logdir /tmp/r/state_cold
   timed state_warm 150 "${STATE[@]}" --logdir /tmp/r/state_warm
+  # The first evaluation after the runs (its program kept by them), then a second.
   timed eval_cold 90 eval --checkpoint /tmp/r/state_cold --episodes 1024
   timed eval_warm 90 eval --checkpoint /tmp/r/state_cold --episodes 1024
 fi

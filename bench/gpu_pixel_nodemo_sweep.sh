@@ -19,10 +19,13 @@
 #
 # PIPELINE=boxes sweeps the `boxes` cell the same way (its bare distance, from the true boxes),
 # and CRITIC=True gives every recipe the critic of the true state (then `asym` is the base).
+# Each recipe's flags go after the pipeline's defaults (boxes: 3-step returns since 2026-12-25,
+# so there u64 and n3 are the same run and n1 is the one-step one); `+` joins recipes (n5+ent3).
 #
 # From the repo root on the GPU machine, with .whl carried:   bash bench/gpu_pixel_nodemo_sweep.sh
 #   RECIPES="asym u128" LIMIT=230 bash bench/gpu_pixel_nodemo_sweep.sh
 #   PIPELINE=boxes CRITIC=True RECIPES="u64 u128 n3 ent3" bash bench/gpu_pixel_nodemo_sweep.sh
+#   PIPELINE=boxes CRITIC=True RECIPES="n5 ent3 n5+ent3" bash bench/gpu_pixel_nodemo_sweep.sh
 source bench/gpu_setup.sh
 EPISODES=${EPISODES:-3000}
 LIMIT=${LIMIT:-500}
@@ -32,14 +35,20 @@ PIXEL=(--pipeline "$PIPELINE" --true-boxes --num-envs 64 --seeds 3 --episodes "$
   --eval-episodes 0)
 declare -A FLAGS=(
   [u64]="" [u32]="--updates-per-step 32" [u16]="--updates-per-step 16" [n3]="--n-step 3"
-  [ent3]="--target-entropy -3" [u128]="--updates-per-step 128" [asym]=""
+  [ent3]="--target-entropy -3" [u128]="--updates-per-step 128" [asym]="" [n1]="--n-step 1"
+  [n5]="--n-step 5"
 )
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
 for recipe in $RECIPES; do
   critic=${CRITIC:-False}
   [ "$recipe" = asym ] && critic=True
-  # shellcheck disable=SC2086  # the recipe's flags split into words
+  flags=()  # a recipe joins others with +, e.g. n5+ent3
+  for part in ${recipe//+/ }; do
+    [ -n "${FLAGS[$part]+set}" ] || { echo "unknown recipe $part; known: ${!FLAGS[*]}" >&2; exit 1; }
+    read -r -a words <<< "${FLAGS[$part]}"
+    flags+=("${words[@]}")
+  done
   train_run "${PIPELINE}_$recipe" "$LIMIT" "${PIXEL[@]}" --asymmetric-critic "$critic" \
-    ${FLAGS[$recipe]} &
+    "${flags[@]}" &
 done
 wait

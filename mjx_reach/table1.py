@@ -127,7 +127,7 @@ class Table1Args:
     """Run the paper's Table 1 (every pipeline x imitation, N seeds) and write it as Markdown."""
 
     cells: tuple[str, ...] = CELLS
-    """Cells to run (default all 30): a row name (the paper's state-sparse, state, boxes, pixel,
+    """Cells to run (default every cell): a row name (the paper's state-sparse, state, boxes, pixel,
     image, curl; then boxes-paper-critic, boxes-1step, pixel-paper-critic, boxes-offset,
     boxes-truth, boxes-truth-1step, boxes-truth-paper-critic, boxes-offset-truth, pixel-truth,
     pixel-truth-paper-critic, image-aug), with `+demos` for its imitation cell."""
