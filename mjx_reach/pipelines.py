@@ -78,11 +78,11 @@ class Pipeline:
     98.2% -> 99.4% with them (docs/TABLE1.md). Not measured for `boxes-offset`."""
     n_step: int = 1
     """Rewards summed before the critic target bootstraps by default (`SACConfig.n_step`; the
-    CLI's `--n-step` overrides it): 3 for `boxes`, where on the true boxes (one H200, 3 seeds,
-    a critic of the true state) it lifted success at 2,000 episodes from 21.9% to 40.8%, every
-    seed above every one-step seed (docs/RESULTS.md). A bare distance says how far the head is
-    from the ball, not which way; a longer return carries the reward further back. Not measured
-    for the other pipelines."""
+    CLI's `--n-step` overrides it): 3 for `boxes`, which it took from 37.4% to 47.3% at 3,000
+    episodes (one H200, 3 seeds each, every seed above every one-step seed; with demos 50.4% to
+    55.7%: docs/TABLE1.md). A bare distance says how far the head is from the ball, not which
+    way; a longer return carries the reward further back. Not measured for the other detector
+    pipelines; on `state` 3 and 5 were no faster (docs/RESULTS.md)."""
     shift: int = 0
     """DrQ's random shift (Kostrikov, Yarats, Fergus 2020): every replay batch's frames (obs
     and next obs, each its own offset) are edge-padded by `shift` px and cropped back to their
