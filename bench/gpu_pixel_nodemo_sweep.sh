@@ -36,7 +36,7 @@ PIXEL=(--pipeline "$PIPELINE" --true-boxes --num-envs 64 --seeds 3 --episodes "$
 declare -A FLAGS=(
   [u64]="" [u32]="--updates-per-step 32" [u16]="--updates-per-step 16" [n3]="--n-step 3"
   [ent3]="--target-entropy -3" [u128]="--updates-per-step 128" [asym]="" [n1]="--n-step 1"
-  [n5]="--n-step 5"
+  [n5]="--n-step 5" [n8]="--n-step 8"
 )
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
 for recipe in $RECIPES; do
