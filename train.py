@@ -100,10 +100,13 @@ def run(ready: launch.Launch, args: cli.TrainArgs, devices: int) -> None:
         f"run directory {logdir}"
     )
     start = time.perf_counter()
-    # Where the time goes: compiling (or loading from the cache), recording demos (the first
-    # epochs' share of steps that do, `training.DemoPhase`), learning (the rest of the epochs).
+    # Where the time goes: compiling (or loading from the cache), set-up (the rest of the time
+    # before the first epoch: restoring or initialising the state, the saver and the logs),
+    # recording demos (the first epochs' share of steps that do, `training.DemoPhase`),
+    # learning (the rest of the epochs).
     compiled_at_start = compilation.compile_stats()
     demos_s = learning_s = 0.0
+    setup_s: float | None = None
     if args.resume:
         state, epoch = ready.restore()
         done = int(state.stats.finished.min())
@@ -144,6 +147,8 @@ def run(ready: launch.Launch, args: cli.TrainArgs, devices: int) -> None:
     ):
         while finished < cfg.episodes and not signals:
             tick, compiled_before = time.perf_counter(), compilation.compile_stats()
+            if setup_s is None:
+                setup_s = tick - start - (compiled_before - compiled_at_start).seconds
             state, per_seed = epoch_program(state, ready.target)
             per_seed = {k: np.asarray(v) for k, v in jax.device_get(per_seed).items()}
             compiled = compilation.compile_stats()
@@ -175,6 +180,7 @@ def run(ready: launch.Launch, args: cli.TrainArgs, devices: int) -> None:
             metrics["perf/compile_trace_s"] = since_start.trace_s
             metrics["perf/compile_lower_s"] = since_start.lower_s
             metrics["perf/compile_cache_hits"] = since_start.cache_hits
+            metrics["perf/setup_s"] = setup_s
             metrics["perf/demos_s"] = demos_s
             metrics["perf/learning_s"] = learning_s
             logger.log(int(metrics["env_steps"]), metrics)
@@ -236,8 +242,9 @@ def run(ready: launch.Launch, args: cli.TrainArgs, devices: int) -> None:
     print(
         f"time: compile {compiled.seconds:.0f} s (tracing {compiled.trace_s:.0f} s, lowering "
         f"{compiled.lower_s:.0f} s, XLA {compiled.backend_s:.0f} s; {compiled.cache_hits} "
-        f"programs from the compile cache, {compiled.cache_writes} added), demos {demos_s:.0f} s, "
-        f"learning {learning_s:.0f} s, evaluation {eval_s:.0f} s"
+        f"programs from the compile cache, {compiled.cache_writes} added), set-up "
+        f"{setup_s or 0.0:.0f} s, demos {demos_s:.0f} s, learning {learning_s:.0f} s, "
+        f"evaluation {eval_s:.0f} s"
         + (f" (its program compiled beside training in {eval_compile_s:.0f} s)" if greedy else "")
     )
     print(f"checkpoints in {ckpt_dir}, metrics in {logdir / 'metrics.csv'}, plot {plot}")

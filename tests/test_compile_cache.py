@@ -45,7 +45,7 @@ def _train(logdir: Path, cache: str, *flags: str) -> dict[str, float]:
         text=True,
     )
     assert done.returncode == 0, done.stderr[-2000:]
-    assert "time: compile" in done.stdout, done.stdout
+    assert "time: compile" in done.stdout and ", set-up " in done.stdout, done.stdout
     with open(logdir / "metrics.csv") as f:
         return {k: float(v) for k, v in list(csv.DictReader(f))[-1].items() if v}
 
@@ -61,6 +61,10 @@ def test_second_run_loads_every_program_from_the_cache(tmp_path):
     assert second["perf/compile_cache_hits"] >= len(entries) > 0
     assert first["perf/compile_cache_hits"] == 0
     assert second["perf/compile_s"] < first["perf/compile_s"]
+    for row in (first, second):  # the split of the run's time counts no second twice
+        parts = ("compile", "setup", "demos", "learning")
+        assert row["perf/setup_s"] >= 0
+        assert sum(row[f"perf/{p}_s"] for p in parts) <= row["perf/wall_clock_s"]
     # The epoch's lowered program was kept by the first run (one for both targets) and read
     # back by the second, which so traced nothing of it (`program_cache`).
     assert len(list((cache / "programs").glob("epoch-*"))) == 1
